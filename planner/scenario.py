@@ -1,0 +1,461 @@
+"""The scenario: fleet, waypoints, obstacles, terrain and settings, loaded and checked.
+
+A scenario file is YAML or JSON with the same structure (see the README for a
+complete example). :func:`load_scenario` reads and validates it before anything
+runs: every mistake is a :class:`ScenarioError` whose text is one line naming
+the field, e.g. ``vehicles[2].v_max: must be > 0, got -3``.
+
+Units are SI throughout: metres, seconds, m/s, m/s². Frame: ENU (x east,
+y north, z up).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import yaml
+
+from planner import terrain as terrain_mod
+from planner.fields import (
+    Fields,
+    ScenarioError,
+    as_bool,
+    as_float,
+    as_int,
+    as_list,
+    as_str,
+    as_vector,
+    int_at_least,
+    join,
+    non_negative,
+    positive,
+)
+from planner.geometry import GeometryError, Polytope, box, polytope
+
+__all__ = [
+    "AssignmentSettings",
+    "PlanningSettings",
+    "Scenario",
+    "ScenarioError",
+    "Vehicle",
+    "Waypoint",
+    "Weights",
+    "load_scenario",
+    "scenario_from_dict",
+]
+
+_ID_FORBIDDEN = set("/*$?#[]{} \t\n\r")
+
+
+@dataclass(frozen=True)
+class Vehicle:
+    """One UAV of the fleet."""
+
+    id: str
+    start: tuple[float, ...]
+    """Start position, ENU [m]."""
+    v_max: float
+    """Maximum speed [m/s]."""
+    a_max: float
+    """Maximum acceleration [m/s²]."""
+    climb_max: float
+    """Maximum climb rate [m/s] (3D; equals ``v_max`` in 2D)."""
+    descent_max: float
+    """Maximum descent rate [m/s] (3D; equals ``v_max`` in 2D)."""
+    endurance: float = math.inf
+    """Longest flight time the UAV can be assigned [s]."""
+
+
+@dataclass(frozen=True)
+class Waypoint:
+    id: str
+    position: tuple[float, ...]
+    """ENU [m]."""
+
+
+@dataclass(frozen=True)
+class PlanningSettings:
+    """Receding-horizon settings (formulation.md §3)."""
+
+    dt: float = 1.0
+    """Step Δt [s], > 0."""
+    horizon: int = 10
+    """Planning horizon N [steps], >= 1."""
+    execution_horizon: int = 1
+    """Execution horizon N_E [steps], 1 … N."""
+    budget: float = 0.5
+    """Wall-clock budget per step [s], > 0 and <= dt."""
+    speed_sides: int = 16
+    """Sides n of the inscribed speed polygon (2D) or of the sphere grid (3D), >= 4."""
+    accel_sides: int = 16
+    """Sides n of the inscribed acceleration polygon, >= 4."""
+    line_of_sight_tests: int = 4
+    """N_test: pieces of the terminal line-of-sight segment, >= 1."""
+    waypoint_tolerance: float = 1.0
+    """ε: a waypoint counts as reached within this ∞-norm distance [m], > 0."""
+    smoothing: float = 1e-3
+    """ρ: weight of Σ|a|₁ in the objective [s³/m], >= 0."""
+    altitude_reference: float | None = None
+    """z_ref of the altitude penalty [m]; the terrain floor (or 0) when unset."""
+    max_steps: int = 2000
+    """Safety cap on steps per UAV in an offline mission, >= 1."""
+
+
+@dataclass(frozen=True)
+class AssignmentSettings:
+    return_to_start: bool = False
+    method: str = "auto"
+    """``auto``, ``enumeration`` or ``scalable``."""
+    time_limit: float = 10.0
+    """Upper bound on the scalable method's solve time [s], > 0."""
+
+
+@dataclass(frozen=True)
+class Weights:
+    assignment: float = 0.0
+    """α of eq. 8: weight of the summed flight time against the makespan, >= 0."""
+    altitude: float = 0.0
+    """α of eq. 21: time-to-go penalty per metre of altitude per step [s/m], >= 0."""
+
+
+@dataclass(frozen=True)
+class Scenario:
+    """A validated mission. Obstacles are stored as given; use :meth:`planning_obstacles`."""
+
+    name: str
+    dim: int
+    vehicles: tuple[Vehicle, ...]
+    waypoints: tuple[Waypoint, ...]
+    obstacles: tuple[Polytope, ...]
+    """As written in the file, not enlarged."""
+    safety_margin: float = 0.0
+    min_separation: float = 0.0
+    sensor_range: float = math.inf
+    planning: PlanningSettings = field(default_factory=PlanningSettings)
+    assignment: AssignmentSettings = field(default_factory=AssignmentSettings)
+    weights: Weights = field(default_factory=Weights)
+    terrain: terrain_mod.TerrainModel | None = None
+    source: str = ""
+
+    @property
+    def floor_z(self) -> float | None:
+        """The lowest altitude a UAV may fly at (3D with terrain), else ``None``."""
+        return None if self.terrain is None else self.terrain.floor_z
+
+    def enlarged_obstacles(self, *, known_only: bool = False) -> tuple[Polytope, ...]:
+        """The scenario's obstacles grown by the safety margin (terrain boxes not included)."""
+        obs = (o for o in self.obstacles if o.known or not known_only)
+        return tuple(o.enlarged(self.safety_margin) for o in obs)
+
+    def terrain_boxes(self) -> tuple[Polytope, ...]:
+        """Terrain as boxes from the ground to height + clearance (clearance is their margin)."""
+        return () if self.terrain is None else tuple(self.terrain.boxes)
+
+    def planning_obstacles(self, *, known_only: bool = True) -> tuple[Polytope, ...]:
+        """Everything a UAV must stay out of: enlarged obstacles plus terrain boxes."""
+        return self.enlarged_obstacles(known_only=known_only) + self.terrain_boxes()
+
+    def vehicle_index(self, uav_id: str) -> int:
+        for i, v in enumerate(self.vehicles):
+            if v.id == uav_id:
+                return i
+        raise KeyError(uav_id)
+
+    def waypoint_index(self, waypoint_id: str) -> int:
+        for i, w in enumerate(self.waypoints):
+            if w.id == waypoint_id:
+                return i
+        raise KeyError(waypoint_id)
+
+
+def load_scenario(path: str | Path) -> Scenario:
+    """Read a YAML or JSON scenario file and validate it (raises :class:`ScenarioError`)."""
+    p = Path(path)
+    try:
+        text = p.read_text(encoding="utf-8")
+    except FileNotFoundError:
+        raise ScenarioError(str(p), "file not found") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ScenarioError(str(p), f"cannot read: {exc}") from None
+    data = _parse(text, p)
+    return scenario_from_dict(data, base_dir=p.parent, name=p.stem, source=str(p))
+
+
+def _parse(text: str, p: Path) -> Any:
+    if p.suffix.lower() == ".json":
+        try:
+            return json.loads(text)
+        except json.JSONDecodeError as exc:
+            raise ScenarioError(str(p), f"not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}: " if mark is not None else ""
+        problem = getattr(exc, "problem", None) or "syntax error"
+        raise ScenarioError(str(p), f"not valid YAML ({where}{problem})") from None
+
+
+def scenario_from_dict(
+    data: Any, *, base_dir: Path | None = None, name: str = "scenario", source: str = ""
+) -> Scenario:
+    """Validate a parsed scenario mapping and build the :class:`Scenario`."""
+    top = Fields(data, "")
+    dim = top.get("dimensions", as_int)
+    if dim not in (2, 3):
+        raise ScenarioError("dimensions", f"must be 2 or 3, got {dim}")
+    scenario_name = top.get("name", as_str, name)
+    margin = non_negative(top.get("safety_margin", as_float, 0.0), "safety_margin")
+    separation = non_negative(top.get("min_separation", as_float, 0.0), "min_separation")
+    sensor_range = top.get("sensor_range", as_float, math.inf)
+    if "sensor_range" in data:
+        positive(sensor_range, "sensor_range")
+
+    planning = _planning(top.sub("planning"), dim)
+    assignment = _assignment(top.sub("assignment"))
+    weights = _weights(top.sub("weights"))
+    vehicles = _vehicles(top.raw("vehicles"), dim)
+    waypoints = _waypoints(top.raw("waypoints"), dim)
+    obstacles = _obstacles(top.raw("obstacles", []), dim)
+    terrain_raw = top.raw("terrain", None)
+    top.done()
+
+    if any(not o.known for o in obstacles) and not math.isfinite(sensor_range):
+        raise ScenarioError("sensor_range", "missing required field (some obstacles are unknown)")
+
+    terrain = None
+    if terrain_raw is not None:
+        if dim != 3:
+            raise ScenarioError("terrain", "only allowed when dimensions is 3")
+        terrain = _terrain(Fields(terrain_raw, "terrain"), base_dir)
+
+    scenario = Scenario(
+        name=scenario_name, dim=dim, vehicles=vehicles, waypoints=waypoints,
+        obstacles=obstacles, safety_margin=margin, min_separation=separation,
+        sensor_range=sensor_range, planning=planning, assignment=assignment,
+        weights=weights, terrain=terrain, source=source,
+    )
+    _check_free_points(scenario)
+    return scenario
+
+
+def _planning(f: Fields, dim: int) -> PlanningSettings:
+    d = PlanningSettings()
+    dt = positive(f.get("dt", as_float, d.dt), f.at("dt"))
+    horizon = int_at_least(f.get("horizon", as_int, d.horizon), 1, f.at("horizon"))
+    n_e = int_at_least(
+        f.get("execution_horizon", as_int, d.execution_horizon), 1, f.at("execution_horizon")
+    )
+    if n_e > horizon:
+        raise ScenarioError(f.at("execution_horizon"), f"must be <= horizon ({horizon}), got {n_e}")
+    budget = positive(f.get("budget", as_float, min(d.budget, dt)), f.at("budget"))
+    if budget > dt:
+        raise ScenarioError(f.at("budget"), f"must be <= dt ({dt:g} s), got {budget:g}")
+    speed_sides = int_at_least(f.get("speed_sides", as_int, d.speed_sides), 4, f.at("speed_sides"))
+    accel_sides = int_at_least(f.get("accel_sides", as_int, d.accel_sides), 4, f.at("accel_sides"))
+    n_test = int_at_least(
+        f.get("line_of_sight_tests", as_int, d.line_of_sight_tests), 1,
+        f.at("line_of_sight_tests"),
+    )
+    tol = positive(f.get("waypoint_tolerance", as_float, d.waypoint_tolerance),
+                   f.at("waypoint_tolerance"))
+    rho = non_negative(f.get("smoothing", as_float, d.smoothing), f.at("smoothing"))
+    z_ref = f.get("altitude_reference", as_float, None)
+    if z_ref is not None and dim != 3:
+        raise ScenarioError(f.at("altitude_reference"), "only allowed when dimensions is 3")
+    max_steps = int_at_least(f.get("max_steps", as_int, d.max_steps), 1, f.at("max_steps"))
+    f.done()
+    return PlanningSettings(dt, horizon, n_e, budget, speed_sides, accel_sides, n_test, tol,
+                            rho, z_ref, max_steps)
+
+
+_METHODS = ("auto", "enumeration", "scalable")
+
+
+def _assignment(f: Fields) -> AssignmentSettings:
+    d = AssignmentSettings()
+    ret = f.get("return_to_start", as_bool, d.return_to_start)
+    method = f.get("method", as_str, d.method)
+    if method not in _METHODS:
+        raise ScenarioError(f.at("method"), f"must be one of {', '.join(_METHODS)}, got {method!r}")
+    limit = positive(f.get("time_limit", as_float, d.time_limit), f.at("time_limit"))
+    f.done()
+    return AssignmentSettings(ret, method, limit)
+
+
+def _weights(f: Fields) -> Weights:
+    a = non_negative(f.get("assignment", as_float, 0.0), f.at("assignment"))
+    z = non_negative(f.get("altitude", as_float, 0.0), f.at("altitude"))
+    f.done()
+    return Weights(a, z)
+
+
+def _check_id(value: object, path: str, seen: dict[str, str]) -> str:
+    ident = as_str(value, path)
+    if not ident or any(c in _ID_FORBIDDEN for c in ident):
+        raise ScenarioError(path, f"must be a non-empty name without spaces or /*$?#[]{{}}, "
+                                  f"got {ident!r}")
+    if ident in seen:
+        raise ScenarioError(path, f"duplicate id {ident!r} (also {seen[ident]})")
+    seen[ident] = path
+    return ident
+
+
+def _non_empty_list(value: object, path: str) -> list[Any]:
+    items = as_list(value, path)
+    if not items:
+        raise ScenarioError(path, "must not be empty")
+    return items
+
+
+def _vehicles(value: object, dim: int) -> tuple[Vehicle, ...]:
+    seen: dict[str, str] = {}
+    out = []
+    for i, item in enumerate(_non_empty_list(value, "vehicles")):
+        f = Fields(item, join("vehicles", i))
+        ident = _check_id(f.raw("id"), f.at("id"), seen)
+        start = f.get("start", lambda v, p: as_vector(v, p, dim))
+        v_max = positive(f.get("v_max", as_float), f.at("v_max"))
+        a_max = positive(f.get("a_max", as_float), f.at("a_max"))
+        if dim == 3:
+            climb = positive(f.get("climb_max", as_float, v_max), f.at("climb_max"))
+            descent = positive(f.get("descent_max", as_float, v_max), f.at("descent_max"))
+        else:
+            climb = descent = v_max
+        endurance = positive(f.get("endurance", as_float, math.inf), f.at("endurance")) \
+            if f.has("endurance") else math.inf
+        f.done()
+        out.append(Vehicle(ident, start, v_max, a_max, climb, descent, endurance))
+    return tuple(out)
+
+
+def _waypoints(value: object, dim: int) -> tuple[Waypoint, ...]:
+    seen: dict[str, str] = {}
+    out = []
+    for i, item in enumerate(_non_empty_list(value, "waypoints")):
+        f = Fields(item, join("waypoints", i))
+        ident = _check_id(f.raw("id"), f.at("id"), seen)
+        pos = f.get("position", lambda v, p: as_vector(v, p, dim))
+        f.done()
+        out.append(Waypoint(ident, pos))
+    return tuple(out)
+
+
+def _obstacles(value: object, dim: int) -> tuple[Polytope, ...]:
+    seen: dict[str, str] = {}
+    out = []
+    for i, item in enumerate(as_list(value, "obstacles")):
+        f = Fields(item, join("obstacles", i))
+        ident = _check_id(f.raw("id", f"obstacle-{i + 1}"), f.at("id"), seen)
+        known = f.get("known", as_bool, True)
+        is_box = f.has("min") or f.has("max")
+        is_poly = f.has("A") or f.has("b")
+        if is_box and is_poly:
+            raise ScenarioError(f.path, "give either min/max (a box) or A/b (a polytope), not both")
+        if not (is_box or is_poly):
+            raise ScenarioError(f.path, "missing required field: min/max for a box or A/b for a "
+                                        "polytope")
+        if is_box:
+            lo = f.get("min", lambda v, p: as_vector(v, p, dim))
+            hi = f.get("max", lambda v, p: as_vector(v, p, dim))
+            for k in range(dim):
+                if not lo[k] < hi[k]:
+                    raise ScenarioError(f.at("min"), f"must be < max in every coordinate, got "
+                                                     f"min[{k}] = {lo[k]:g} >= max[{k}] = "
+                                                     f"{hi[k]:g}")
+            obstacle = box(lo, hi, id=ident, known=known)
+        else:
+            rows = as_list(f.raw("A"), f.at("A"))
+            if not rows:
+                raise ScenarioError(f.at("A"), "must not be empty")
+            A = [as_vector(r, join(f.at("A"), k), dim) for k, r in enumerate(rows)]
+            b = f.get("b", lambda v, p: as_vector(v, p, len(rows)))
+            try:
+                obstacle = polytope(A, b, id=ident, known=known)
+            except GeometryError as exc:
+                raise ScenarioError(f.path, str(exc)) from None
+        f.done()
+        out.append(obstacle)
+    return tuple(out)
+
+
+def _terrain(f: Fields, base_dir: Path | None) -> terrain_mod.TerrainModel:
+    has_file = f.has("file")
+    has_grid = f.has("heights")
+    if has_file == has_grid:
+        raise ScenarioError(f.path, "give exactly one of file (an ESRI ASCII grid) or heights")
+    clearance = non_negative(f.get("clearance", as_float, 0.0), f.at("clearance"))
+    step = positive(f.get("height_step", as_float, 1.0), f.at("height_step"))
+    if has_file:
+        rel = f.get("file", as_str)
+        path = (base_dir / rel) if base_dir is not None else Path(rel)
+        try:
+            dem = terrain_mod.read_esri_ascii(path)
+        except terrain_mod.TerrainError as exc:
+            raise ScenarioError(f.at("file"), str(exc)) from None
+        # The file's header gives cell size and corner; an origin here moves the grid.
+        if f.has("origin"):
+            dem = terrain_mod.dem_from_array(dem.heights, dem.cellsize,
+                                             f.get("origin", _pair))
+    else:
+        rows = _non_empty_list(f.raw("heights"), f.at("heights"))
+        grid_rows = [as_vector(r, join(f.at("heights"), k)) for k, r in enumerate(rows)]
+        widths = {len(r) for r in grid_rows}
+        if len(widths) != 1 or 0 in widths:
+            raise ScenarioError(f.at("heights"), "rows must all have the same, non-zero length")
+        cell = positive(f.get("cell_size", as_float), f.at("cell_size"))
+        origin = f.get("origin", _pair)
+        dem = terrain_mod.dem_from_array(np.array(grid_rows, dtype=np.float64), cell, origin)
+    f.done()
+    return terrain_mod.build_terrain(dem, clearance=clearance, height_step=step,
+                                     id_prefix="terrain")
+
+
+def _pair(value: object, path: str) -> tuple[float, float]:
+    x, y = as_vector(value, path, 2)
+    return (x, y)
+
+
+def _check_free_points(s: Scenario) -> None:
+    """Starts and waypoints must lie outside every enlarged obstacle and above the terrain."""
+    enlarged = s.enlarged_obstacles()
+    points: list[tuple[str, tuple[float, ...]]] = [
+        (f"vehicles[{i}].start", v.start) for i, v in enumerate(s.vehicles)
+    ] + [(f"waypoints[{i}].position", w.position) for i, w in enumerate(s.waypoints)]
+    for path, p in points:
+        for o in enlarged:
+            if o.contains(p):
+                how = "inside" if o.margin == 0 or o.enlarged(-s.safety_margin).contains(p) \
+                    else f"within the safety margin ({s.safety_margin:g} m) of"
+                raise ScenarioError(path, f"{_fmt(p)} is {how} obstacle {o.id!r}")
+        if s.terrain is not None:
+            need = s.terrain.top_at(p[0], p[1])
+            if p[2] < need - 1e-9:
+                raise ScenarioError(path, f"{_fmt(p)} is below the terrain clearance (needs "
+                                          f"z >= {need:g} m here)")
+            for t in s.terrain.boxes:
+                if t.contains(p):
+                    raise ScenarioError(path, f"{_fmt(p)} is inside terrain box {t.id!r}")
+
+
+def _fmt(p: tuple[float, ...]) -> str:
+    return "(" + ", ".join(f"{x:g}" for x in p) + ")"
+
+
+def scenario_summary(s: Scenario) -> Mapping[str, object]:
+    """A few numbers describing the scenario, for reports."""
+    return {
+        "name": s.name,
+        "dimensions": s.dim,
+        "vehicles": len(s.vehicles),
+        "waypoints": len(s.waypoints),
+        "obstacles": len(s.obstacles),
+        "terrain_cells": 0 if s.terrain is None else s.terrain.cell_count,
+        "terrain_boxes": 0 if s.terrain is None else len(s.terrain.boxes),
+    }
