@@ -1,0 +1,1 @@
+"""Vendored Foxglove JSON schemas (data files; see README.md and LICENSE here)."""

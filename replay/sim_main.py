@@ -1,0 +1,258 @@
+"""Run N simulated vehicles in one process, each on its own numbered UDP port.
+
+Each vehicle sends from an ephemeral port to where MAVSDK listens (the vehicle
+side is `udpout:127.0.0.1:PORT`, the agent connects with
+`udpin://127.0.0.1:PORT`), so vehicles can be started before or after their
+agents. One thread serves every vehicle: it sleeps in `select` until a socket is
+readable or a telemetry message is due.
+
+Specs are plain data so that this module knows nothing of scenarios: the caller
+converts a scenario's ENU start positions with `agent.frames.enu_to_ned`.
+"""
+
+from __future__ import annotations
+
+import argparse
+import math
+import selectors
+import signal
+import threading
+import types
+from collections.abc import Callable, Iterable, Mapping, Sequence
+from dataclasses import dataclass, field
+from types import MappingProxyType
+
+from replay.clock import Clock, RealTimeClock
+from replay.geodesy import DEFAULT_ORIGIN, GeoPoint
+from replay.mavlink_vehicle import MavlinkVehicle, VehicleStats
+from replay.udp_link import UdpLink
+from replay.vehicle_model import PointMassAutopilot, VehicleLimits
+
+DEFAULT_BASE_PORT = 14540
+_MAX_WAIT_S = 0.05  # how often the loop looks at the stop flag
+
+
+class SimSpecError(ValueError):
+    """A vehicle spec is malformed (bad port, start or limits, duplicate id or port)."""
+
+
+@dataclass(frozen=True)
+class VehicleSpec:
+    """One simulated vehicle.
+
+    uav_id: the UAV's name (for logs and the returned stats).
+    port: the UDP port the agent's MAVSDK listens on (`udpin://HOST:PORT`).
+    start_ned_m: where it stands, local NED (m) about the origin; its `down` is the ground.
+    v_max_m_s, a_max_m_s2: speed and acceleration limits (Euclidean, > 0).
+    host: loopback by default.
+    system_id: its MAVLink system id.
+    params: PX4 parameter overrides (`replay.vehicle_model.PARAMS`).
+    """
+
+    uav_id: str
+    port: int
+    start_ned_m: tuple[float, float, float]
+    v_max_m_s: float
+    a_max_m_s2: float
+    host: str = "127.0.0.1"
+    system_id: int = 1
+    params: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+
+    def __post_init__(self) -> None:
+        if not 0 < self.port < 65536:
+            raise SimSpecError(f"{self.uav_id}: port must be in 1..65535, got {self.port}")
+        if len(self.start_ned_m) != 3 or not all(math.isfinite(x) for x in self.start_ned_m):
+            raise SimSpecError(f"{self.uav_id}: start_ned_m must be 3 finite numbers")
+        if not 1 <= self.system_id <= 255:
+            raise SimSpecError(f"{self.uav_id}: system_id must be in 1..255")
+
+    @property
+    def vehicle_url(self) -> str:
+        """The vehicle's side of the link."""
+        return f"udpout:{self.host}:{self.port}"
+
+    @property
+    def mavsdk_url(self) -> str:
+        """What the agent passes to MAVSDK to fly this vehicle."""
+        return f"udpin://{self.host}:{self.port}"
+
+
+def numbered_specs(
+    starts_ned_m: Mapping[str, Sequence[float]],
+    v_max_m_s: float,
+    a_max_m_s2: float,
+    base_port: int = DEFAULT_BASE_PORT,
+) -> list[VehicleSpec]:
+    """One spec per UAV, on ports `base_port + i` in the mapping's order."""
+    return [
+        VehicleSpec(uav_id, base_port + i, (float(s[0]), float(s[1]), float(s[2])),
+                    v_max_m_s, a_max_m_s2)
+        for i, (uav_id, s) in enumerate(starts_ned_m.items())
+    ]
+
+
+def build_vehicle(
+    spec: VehicleSpec,
+    clock: Clock,
+    origin: GeoPoint = DEFAULT_ORIGIN,
+    physics_dt_s: float = 0.02,
+) -> MavlinkVehicle:
+    """A vehicle for `spec` on its own UDP socket."""
+    try:
+        limits = VehicleLimits(v_max_m_s=spec.v_max_m_s, a_max_m_s2=spec.a_max_m_s2)
+        model = PointMassAutopilot(spec.start_ned_m, limits, spec.params, physics_dt_s)
+    except ValueError as exc:
+        raise SimSpecError(f"{spec.uav_id}: {exc}") from exc
+    return MavlinkVehicle(
+        model, UdpLink(spec.vehicle_url), clock, system_id=spec.system_id, origin=origin
+    )
+
+
+def _check_unique(specs: Sequence[VehicleSpec]) -> None:
+    ids = [s.uav_id for s in specs]
+    ports = [(s.host, s.port) for s in specs]
+    if len(set(ids)) != len(ids):
+        raise SimSpecError(f"duplicate uav_id in {ids}")
+    if len(set(ports)) != len(ports):
+        raise SimSpecError(f"duplicate port in {[p for _, p in ports]}")
+
+
+class VehicleRunner:
+    """Serves several vehicles from one thread until a stop event is set."""
+
+    def __init__(self, vehicles: Mapping[str, MavlinkVehicle], clock: Clock) -> None:
+        self.vehicles = dict(vehicles)
+        self.clock = clock
+
+    def run(self, stop: threading.Event) -> None:
+        with selectors.DefaultSelector() as selector:
+            for vehicle in self.vehicles.values():
+                selector.register(vehicle.link, selectors.EVENT_READ, vehicle)
+            wake = {id(v): v.update() for v in self.vehicles.values()}
+            while not stop.is_set():
+                now = self.clock.link_s()
+                timeout = min(max(min(wake.values(), default=now) - now, 0.0), _MAX_WAIT_S)
+                ready = {id(key.data) for key, _ in selector.select(timeout)}
+                now = self.clock.link_s()
+                for vehicle in self.vehicles.values():
+                    if id(vehicle) in ready or wake[id(vehicle)] <= now:
+                        wake[id(vehicle)] = vehicle.update()
+
+    def close(self) -> None:
+        for vehicle in self.vehicles.values():
+            vehicle.close()
+
+
+class RunningVehicles:
+    """Vehicles served from a background thread; a context manager that stops them."""
+
+    def __init__(self, runner: VehicleRunner) -> None:
+        self.runner = runner
+        self._stop = threading.Event()
+        self._thread = threading.Thread(
+            target=runner.run, args=(self._stop,), name="skein-vehicles", daemon=True
+        )
+        self._thread.start()
+
+    @property
+    def vehicles(self) -> dict[str, MavlinkVehicle]:
+        return self.runner.vehicles
+
+    def stop(self) -> dict[str, VehicleStats]:
+        """Stop serving, close the sockets and return each vehicle's stats."""
+        self._stop.set()
+        self._thread.join()
+        stats = {uav_id: v.stats for uav_id, v in self.vehicles.items()}
+        self.runner.close()
+        return stats
+
+    def __enter__(self) -> RunningVehicles:
+        return self
+
+    def __exit__(self, *exc: object) -> None:
+        if self._thread.is_alive():
+            self.stop()
+
+
+def _build_all(
+    specs: Iterable[VehicleSpec], clock: Clock, origin: GeoPoint
+) -> VehicleRunner:
+    spec_list = list(specs)
+    _check_unique(spec_list)
+    vehicles: dict[str, MavlinkVehicle] = {}
+    try:
+        for spec in spec_list:
+            vehicles[spec.uav_id] = build_vehicle(spec, clock, origin)
+    except BaseException:
+        for vehicle in vehicles.values():
+            vehicle.close()
+        raise
+    return VehicleRunner(vehicles, clock)
+
+
+def start_vehicles(
+    specs: Iterable[VehicleSpec],
+    time_scale: float = 1.0,
+    origin: GeoPoint = DEFAULT_ORIGIN,
+) -> RunningVehicles:
+    """Start the vehicles in a background thread (real time × `time_scale` for the physics)."""
+    return RunningVehicles(_build_all(specs, RealTimeClock(time_scale), origin))
+
+
+def run_vehicles(
+    specs: Iterable[VehicleSpec],
+    time_scale: float = 1.0,
+    *,
+    origin: GeoPoint = DEFAULT_ORIGIN,
+    stop: threading.Event | None = None,
+    on_ready: Callable[[Mapping[str, MavlinkVehicle]], None] | None = None,
+) -> dict[str, VehicleStats]:
+    """Serve the vehicles in this thread until `stop` is set or SIGINT / SIGTERM arrives.
+
+    Signal handlers are installed only when called from the main thread, and the
+    previous ones are restored on return. Returns each vehicle's stats.
+    """
+    stop_event = stop if stop is not None else threading.Event()
+    runner = _build_all(specs, RealTimeClock(time_scale), origin)
+    previous: dict[int, object] = {}
+
+    def _on_signal(signum: int, frame: types.FrameType | None) -> None:
+        stop_event.set()
+
+    try:
+        if threading.current_thread() is threading.main_thread():
+            for signum in (signal.SIGINT, signal.SIGTERM):
+                previous[signum] = signal.signal(signum, _on_signal)
+        if on_ready is not None:
+            on_ready(runner.vehicles)
+        runner.run(stop_event)
+        return {uav_id: v.stats for uav_id, v in runner.vehicles.items()}
+    finally:
+        for signum, handler in previous.items():
+            signal.signal(signum, handler)  # type: ignore[arg-type]
+        runner.close()
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m replay.sim_main --count 4`: vehicles on a line 5 m apart, for manual runs."""
+    parser = argparse.ArgumentParser(description="Simulated PX4-like point-mass vehicles.")
+    parser.add_argument("--count", type=int, default=1, help="number of vehicles")
+    parser.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,
+                        help="MAVSDK port of the first vehicle (udpin://127.0.0.1:PORT)")
+    parser.add_argument("--time-scale", type=float, default=1.0, help="physics speed-up")
+    parser.add_argument("--v-max", type=float, default=5.0, help="speed limit, m/s")
+    parser.add_argument("--a-max", type=float, default=3.0, help="acceleration limit, m/s²")
+    args = parser.parse_args(argv)
+    starts = {f"uav{i}": (0.0, 5.0 * i, 0.0) for i in range(args.count)}
+    specs = numbered_specs(starts, args.v_max, args.a_max, args.base_port)
+    for spec in specs:
+        print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}")
+    stats = run_vehicles(specs, args.time_scale)
+    for uav_id, s in stats.items():
+        print(f"{uav_id}: {s.setpoints_received} setpoints, largest offboard gap "
+              f"{s.max_offboard_gap_s * 1000:.0f} ms, {s.failsafe_count} failsafes")
+    return 0
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
