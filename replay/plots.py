@@ -12,13 +12,13 @@ from pathlib import Path
 import matplotlib
 
 matplotlib.use("Agg")
-import matplotlib.pyplot as plt  # noqa: E402
-import numpy as np  # noqa: E402
-from matplotlib.axes import Axes  # noqa: E402
-from matplotlib.patches import Polygon  # noqa: E402
+import matplotlib.pyplot as plt
+import numpy as np
+from matplotlib.axes import Axes
+from matplotlib.patches import Polygon
 
-from planner.geometry import Polytope  # noqa: E402
-from planner.scenario import Scenario  # noqa: E402
+from planner.geometry import Polytope
+from planner.scenario import Scenario
 
 COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
 
