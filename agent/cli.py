@@ -18,6 +18,7 @@ from planner.fields import ScenarioError
 # subcommand name -> module implementing it
 COMMANDS: dict[str, str] = {
     "assign": "agent.cmd_assign",
+    "sim": "agent.cmd_sim",
 }
 
 EXIT_BAD_INPUT = 2

@@ -8,10 +8,23 @@ a key is an error naming it, never a silently ignored option.
 from __future__ import annotations
 
 import math
+import re
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
 T = TypeVar("T")
+
+# An id (swarm, UAV, leader, waypoint, obstacle) is an ASCII word that is safe as one
+# zenoh key chunk: no `*`, `$`, `?`, `#`, `/`, no whitespace. `(?![\s\S])` anchors at the
+# true end of the string in both Python's `re` and ECMA-262 (Python's `$` would also
+# match before a trailing newline), so the same pattern serves the JSON schemas.
+ID_MAX_LENGTH = 64
+ID_PATTERN = r"^[A-Za-z0-9][A-Za-z0-9_.-]{0,63}(?![\s\S])"
+_ID_RE = re.compile(ID_PATTERN)
+
+
+def is_valid_id(value: object) -> bool:
+    return isinstance(value, str) and _ID_RE.search(value) is not None
 
 
 class ScenarioError(ValueError):
@@ -132,7 +145,8 @@ class Fields:
             raise ScenarioError(path or "scenario", f"must be a mapping, got {type_name(value)}")
         for key in value:
             if not isinstance(key, str):
-                raise ScenarioError(path or "scenario", f"keys must be strings, got {describe(key)}")
+                raise ScenarioError(path or "scenario",
+                                    f"keys must be strings, got {describe(key)}")
         self._data: Mapping[str, Any] = value
         self._path = path
         self._taken: set[str] = set()

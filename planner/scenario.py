@@ -32,6 +32,7 @@ from planner.fields import (
     as_str,
     as_vector,
     int_at_least,
+    is_valid_id,
     join,
     non_negative,
     positive,
@@ -49,8 +50,6 @@ __all__ = [
     "load_scenario",
     "scenario_from_dict",
 ]
-
-_ID_FORBIDDEN = set("/*$?#[]{} \t\n\r")
 
 
 @dataclass(frozen=True)
@@ -298,9 +297,9 @@ def _weights(f: Fields) -> Weights:
 
 def _check_id(value: object, path: str, seen: dict[str, str]) -> str:
     ident = as_str(value, path)
-    if not ident or any(c in _ID_FORBIDDEN for c in ident):
-        raise ScenarioError(path, f"must be a non-empty name without spaces or /*$?#[]{{}}, "
-                                  f"got {ident!r}")
+    if not is_valid_id(ident):
+        raise ScenarioError(path, f"must be 1-64 letters, digits, '_', '.' or '-' starting with "
+                                  f"a letter or digit, got {ident!r}")
     if ident in seen:
         raise ScenarioError(path, f"duplicate id {ident!r} (also {seen[ident]})")
     seen[ident] = path
@@ -375,7 +374,7 @@ def _obstacles(value: object, dim: int) -> tuple[Polytope, ...]:
             if not rows:
                 raise ScenarioError(f.at("A"), "must not be empty")
             A = [as_vector(r, join(f.at("A"), k), dim) for k, r in enumerate(rows)]
-            b = f.get("b", lambda v, p: as_vector(v, p, len(rows)))
+            b = as_vector(f.raw("b"), f.at("b"), len(A))
             try:
                 obstacle = polytope(A, b, id=ident, known=known)
             except GeometryError as exc:

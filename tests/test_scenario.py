@@ -116,7 +116,7 @@ ERRORS_2D = [
     ("vehicles.0.start", ..., "vehicles[0].start: missing required field"),
     ("vehicles.0.colour", "red", "vehicles[0].colour: unknown field"),
     ("vehicles.1.id", "a", "vehicles[1].id: duplicate id 'a'"),
-    ("vehicles.1.id", "a b", "vehicles[1].id: must be a non-empty name"),
+    ("vehicles.1.id", "a b", "vehicles[1].id: must be 1-64 letters, digits"),
     ("vehicles.0.endurance", -1, "vehicles[0].endurance: must be > 0, got -1"),
     ("vehicles", [], "vehicles: must not be empty"),
     ("vehicles", {"id": "a"}, "vehicles: must be a list, got a mapping"),
