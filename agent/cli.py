@@ -17,7 +17,10 @@ from planner.fields import ScenarioError
 
 # subcommand name -> module implementing it
 COMMANDS: dict[str, str] = {
+    "agent": "agent.cmd_agent",
     "assign": "agent.cmd_assign",
+    "leader": "agent.cmd_leader",
+    "plan": "agent.cmd_plan",
     "sim": "agent.cmd_sim",
 }
 

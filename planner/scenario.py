@@ -147,6 +147,15 @@ class Scenario:
         """The lowest altitude a UAV may fly at (3D with terrain), else ``None``."""
         return None if self.terrain is None else self.terrain.floor_z
 
+    @property
+    def graph_node_spacing(self) -> float | None:
+        """Node thinning of visibility graphs: two DEM cells over terrain, none otherwise.
+
+        On the 120 × 100-cell example DEM this keeps 1,571 of 4,346 nodes, builds the
+        graph 6× faster and changes distances by at most 0.16 % (bench/visibility.py).
+        """
+        return None if self.terrain is None else 2.0 * self.terrain.dem.cellsize
+
     def enlarged_obstacles(self, *, known_only: bool = False) -> tuple[Polytope, ...]:
         """The scenario's obstacles grown by the safety margin (terrain boxes not included)."""
         obs = (o for o in self.obstacles if o.known or not known_only)

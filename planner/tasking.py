@@ -48,15 +48,6 @@ class MissionAssignment:
         return np.vstack(points)
 
 
-def graph_node_spacing(scenario: Scenario) -> float | None:
-    """Node thinning of the visibility graph: two DEM cells over terrain, none otherwise.
-
-    On the 120 × 100-cell example DEM this keeps 1,571 of 4,346 nodes, builds the
-    graph 6× faster and changes distances by at most 0.16 % (bench/visibility.py).
-    """
-    return None if scenario.terrain is None else 2.0 * scenario.terrain.dem.cellsize
-
-
 def assignment_obstacles(scenario: Scenario) -> tuple[Polytope, ...]:
     """What the assignment routes around: the known obstacles, enlarged, and the terrain."""
     return scenario.planning_obstacles(known_only=True)
@@ -94,7 +85,7 @@ def assign_mission(
     graph = build_visibility_graph(
         np.vstack([start_points, wp_points]), obs, floor_z=scenario.floor_z,
         steiner_per_edge=steiner_per_edge if scenario.dim == 3 else 0,
-        node_spacing=graph_node_spacing(scenario),
+        node_spacing=scenario.graph_node_spacing,
     )
     tables = distance_tables(graph, len(fleet), len(wps))
     problem = AssignmentProblem(
