@@ -3,8 +3,10 @@
 At every step ``t_k = k Δt`` each UAV that still has waypoints plans with the
 receding-horizon step from its state, deconflicting against the other UAVs'
 plans of the step before (what a live agent would have received), and flies
-the setpoint for ``Δt`` on the point-mass model the simulated autopilot uses
-(:func:`planner.pointmass.track_velocity`). A UAV that has visited its last
+the step's first input for ``Δt`` on the point-mass model (the double integrator
+of eq. 9, :func:`planner.pointmass.double_integrator_step`: what the planner
+assumed; the live agent gets the same by streaming the planned velocity ramp at
+10 Hz or more). A UAV that has visited its last
 waypoint brakes and holds. An unknown obstacle becomes known when a UAV comes
 within the scenario's ``sensor_range``; from then on every plan includes it and
 the cost maps are rebuilt.
@@ -24,7 +26,7 @@ import numpy as np
 from planner.geometry import FloatArray, Polytope, segment_is_free
 from planner.horizon import OtherPlan, PlanStatus, StepInput, StepResult, plan_step
 from planner.navigator import Navigator, NavigatorSettings, WorldMap, newly_seen, resample_plan
-from planner.pointmass import track_velocity
+from planner.pointmass import double_integrator_step, track_velocity
 from planner.scenario import Scenario
 
 Clock = Callable[[], float]
@@ -185,12 +187,11 @@ def fly_mission(
             p, v = state[uav]
             a_max = nav.settings.limits.a_max
             if uav in results:
-                target = results[uav].setpoint.velocity
+                nxt = double_integrator_step(p, v, results[uav].setpoint.acceleration, dt)
                 plans[uav] = results[uav].positions
             else:  # holding: brake to a stop and stay
-                target = np.zeros_like(v)
+                nxt = track_velocity(p, v, np.zeros_like(v), a_max, dt)
                 plans[uav] = np.repeat(p[None, :], horizon + 1, axis=0)
-            nxt = track_velocity(p, v, target, a_max, dt, v_max=nav.settings.limits.v_max)
             state[uav] = (nxt.position, nxt.velocity)
         k += 1
         for uav, nav in navs.items():
