@@ -20,11 +20,9 @@ from matplotlib.patches import Polygon
 from planner.geometry import Polytope
 from planner.scenario import Scenario
 
-COLOURS = plt.rcParams["axes.prop_cycle"].by_key()["color"]
-
-
 def colour(i: int) -> str:
-    return str(COLOURS[i % len(COLOURS)])
+    """The i-th colour of matplotlib's default cycle."""
+    return f"C{i % 10}"
 
 
 def _footprint(o: Polytope) -> np.ndarray:
