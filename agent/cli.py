@@ -23,6 +23,7 @@ COMMANDS: dict[str, str] = {
     "plan": "agent.cmd_plan",
     "sim": "agent.cmd_sim",
     "replay": "agent.cmd_replay",
+    "plot": "agent.cmd_plot",
     "swarm": "agent.cmd_swarm",
 }
 

@@ -68,6 +68,7 @@ def run(args: argparse.Namespace) -> int:
     fly_wall = time.perf_counter() - t1
     report = {
         "scenario": scenario.name,
+        "scenario_file": str(args.scenario),
         "assignment": assignment_report(ma, wall_time_s=assign_wall if args.timings else None),
         **mission_report(result, timings=args.timings),
     }

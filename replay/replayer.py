@@ -16,7 +16,10 @@ from __future__ import annotations
 
 import json
 import math
+import multiprocessing
+import time
 from collections.abc import Callable, Iterator
+from concurrent.futures import ProcessPoolExecutor
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -205,15 +208,29 @@ def _with_budget(inp: StepInput, budget: float) -> StepInput:
     return StepInput.from_dict(d)
 
 
-def replay_file(path: str | Path, *, clock: Callable[[], float] | None = None,
+def _check_timed(solve: RecordedSolve) -> Verdict:
+    return check_solve(solve, time.perf_counter)
+
+
+def replay_file(path: str | Path, *, jobs: int = 1,
                 progress: Callable[[int, Verdict], None] | None = None) -> ReplaySummary:
-    """Check every solve of a recording."""
+    """Check every solve of a recording, on ``jobs`` processes (solves are independent)."""
     summary = ReplaySummary(Path(path), Recording(path).complete)
-    for i, solve in enumerate(recorded_solves(path)):
-        v = check_solve(solve, clock)
-        summary.verdicts.append(v)
-        if progress is not None:
-            progress(i, v)
+    solves = recorded_solves(path)
+    if jobs <= 1:
+        verdicts: Iterator[Verdict] = (_check_timed(s) for s in solves)
+        pool = None
+    else:
+        pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
+        verdicts = pool.map(_check_timed, solves, chunksize=4)
+    try:
+        for i, v in enumerate(verdicts):
+            summary.verdicts.append(v)
+            if progress is not None:
+                progress(i, v)
+    finally:
+        if pool is not None:
+            pool.shutdown(cancel_futures=True)
     return summary
 
 
@@ -225,6 +242,6 @@ def recorded_duration_s(summary: ReplaySummary) -> float:
     return max(ts) - min(ts) + (summary.verdicts[0].solve.inp.options.dt)
 
 
-def speed_up(summary: ReplaySummary) -> float:
-    wall = sum(v.wall_s for v in summary.verdicts)
-    return recorded_duration_s(summary) / wall if wall > 0 else math.inf
+def speed_up(summary: ReplaySummary, wall_s: float) -> float:
+    """Flight time covered per second of replay."""
+    return recorded_duration_s(summary) / wall_s if wall_s > 0 else math.inf
