@@ -175,7 +175,7 @@ class Fields:
         if key not in self._data:
             if default is REQUIRED:
                 raise ScenarioError(self.at(key), "missing required field")
-            return default  # type: ignore[no-any-return]
+            return default
         return convert(self._data[key], self.at(key))
 
     def sub(self, key: str, *, optional: bool = True) -> Fields:

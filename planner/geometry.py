@@ -79,7 +79,10 @@ class Polytope:
                         self.is_box, self.margin, self._edges)
 
     def signed_distance_bound(self, p: ArrayLike) -> float:
-        """``max_f (A_f p - b_f)``: negative inside, positive outside (a lower bound on distance)."""
+        """``max_f (A_f p - b_f)``: negative inside, positive outside.
+
+        Outside, it is a lower bound on the Euclidean distance to the polytope.
+        """
         return float(np.max(self.A @ np.asarray(p, dtype=np.float64) - self.b))
 
     def contains(self, p: ArrayLike, *, tol: float = EPS) -> bool:
@@ -93,7 +96,8 @@ class Polytope:
 
     def segment_hits_interior(self, p: ArrayLike, q: ArrayLike, *, tol: float = EPS) -> bool:
         """True when the segment ``p -> q`` passes through the interior (Cyrus-Beck clipping)."""
-        return bool(self.segments_hit_interior(np.asarray(p)[None], np.asarray(q)[None], tol=tol)[0])
+        hits = self.segments_hit_interior(np.asarray(p)[None], np.asarray(q)[None], tol=tol)
+        return bool(hits[0])
 
     def segments_hit_interior(
         self, p: ArrayLike, q: ArrayLike, *, tol: float = EPS
@@ -266,39 +270,3 @@ def segment_is_free(
         if o.segment_hits_interior(p_a, q_a, tol=tol):
             return False
     return True
-
-
-def boxes_hit_interior(
-    p: ArrayLike, q: ArrayLike, lo: ArrayLike, hi: ArrayLike, *, tol: float = EPS
-) -> NDArray[np.bool_]:
-    """Vectorised :meth:`Polytope.segments_hit_interior` for axis-aligned boxes ``[lo, hi]``.
-
-    ``p``, ``q`` (segment ends) and ``lo``, ``hi`` (box corners) have shapes
-    ``(..., d)`` that broadcast together, e.g. ``(n, 1, d)`` segments against
-    ``(1, m, d)`` boxes for an ``(n, m)`` table. Same semantics as the
-    Cyrus-Beck test: True when the segment is strictly inside (deeper than
-    ``tol``) over a parameter interval longer than ``tol / length``.
-    """
-    p_a = np.asarray(p, dtype=np.float64)
-    q_a = np.asarray(q, dtype=np.float64)
-    lo_a = np.asarray(lo, dtype=np.float64)
-    hi_a = np.asarray(hi, dtype=np.float64)
-    d = p_a.shape[-1]
-    t_lo: FloatArray | float = 0.0
-    t_hi: FloatArray | float = 1.0
-    length_sq: FloatArray | float = 0.0
-    with np.errstate(divide="ignore", invalid="ignore"):
-        for a in range(d):
-            pa = p_a[..., a]
-            da = q_a[..., a] - pa
-            inv = 1.0 / da
-            t1 = (lo_a[..., a] + tol - pa) * inv
-            t2 = (hi_a[..., a] - tol - pa) * inv
-            # Parallel to this slab (da == 0): inside gives (-inf, inf), outside or on the
-            # shrunk face gives an empty interval (fmin/fmax skip a lone NaN).
-            t_lo = np.maximum(t_lo, np.fmin(t1, t2))
-            t_hi = np.minimum(t_hi, np.fmax(t1, t2))
-            length_sq = length_sq + da * da
-    seg_len = np.sqrt(length_sq)
-    min_len = np.where(seg_len > 0.0, tol / np.maximum(seg_len, 1e-300), 0.0)
-    return np.asarray(np.asarray(t_hi) - np.asarray(t_lo) > min_len)

@@ -147,23 +147,23 @@ def fly_mission(
     flights: dict[str, Flight] = {}
     state: dict[str, tuple[FloatArray, FloatArray]] = {}
     plans: dict[str, FloatArray] = {}
-    for v in scenario.vehicles:
-        route = tuple(routes.get(v.id, ()))
-        settings = NavigatorSettings.of_scenario(scenario, v.id, budget=solve_budget,
+    for vehicle in scenario.vehicles:
+        route = tuple(routes.get(vehicle.id, ()))
+        settings = NavigatorSettings.of_scenario(scenario, vehicle.id, budget=solve_budget,
                                                  **option_overrides)
-        navs[v.id] = Navigator(settings, world, route)
-        p0 = np.array(v.start, dtype=np.float64)
+        navs[vehicle.id] = Navigator(settings, world, route)
+        p0 = np.array(vehicle.start, dtype=np.float64)
         v0 = np.zeros(scenario.dim)
-        state[v.id] = (p0, v0)
-        flights[v.id] = Flight(v.id, route, [0.0], [p0.copy()], [v0.copy()])
-        plans[v.id] = np.repeat(p0[None, :], scenario.planning.horizon + 1, axis=0)
+        state[vehicle.id] = (p0, v0)
+        flights[vehicle.id] = Flight(vehicle.id, route, [0.0], [p0.copy()], [v0.copy()])
+        plans[vehicle.id] = np.repeat(p0[None, :], scenario.planning.horizon + 1, axis=0)
     discoveries: list[tuple[float, str, str]] = []
     horizon = scenario.planning.horizon
 
     k = 0
     while k < n_max and not all(n.done for n in navs.values()):
         t = k * dt
-        for uav, nav in navs.items():
+        for uav in navs:
             seen = newly_seen(unknown, state[uav][0], scenario.sensor_range, world)
             if seen and world.add_obstacles(seen):
                 discoveries.extend((t, uav, o.id) for o in seen)
@@ -228,7 +228,7 @@ def flight_violations(
     Segments (not only samples) are checked against every obstacle, unknown
     ones included, enlarged by the safety margin, and the terrain.
     """
-    v = scenario.vehicles[scenario.vehicle_index(flight.uav_id)]
+    vehicle = scenario.vehicles[scenario.vehicle_index(flight.uav_id)]
     obs = tuple(obstacles) if obstacles is not None else scenario.planning_obstacles(
         known_only=False)
     pos = flight.positions()
@@ -239,14 +239,14 @@ def flight_violations(
         if not segment_is_free(obs, pos[i], pos[i + 1], tol=depth_tol):
             out.append(f"t={flight.t[i]:g}: segment enters an obstacle")
     speed = np.linalg.norm(vel, axis=1)
-    for i in np.nonzero(speed > v.v_max * (1 + speed_tol) + speed_tol)[0]:
-        out.append(f"t={flight.t[i]:g}: speed {speed[i]:.4f} > v_max {v.v_max:g}")
+    for j in np.nonzero(speed > vehicle.v_max * (1 + speed_tol) + speed_tol)[0]:
+        out.append(f"t={flight.t[j]:g}: speed {speed[j]:.4f} > v_max {vehicle.v_max:g}")
     acc = np.linalg.norm(np.diff(vel, axis=0), axis=1) / dt
-    for i in np.nonzero(acc > v.a_max * (1 + accel_tol) + accel_tol)[0]:
-        out.append(f"t={flight.t[i]:g}: acceleration {acc[i]:.4f} > a_max {v.a_max:g}")
+    for j in np.nonzero(acc > vehicle.a_max * (1 + accel_tol) + accel_tol)[0]:
+        out.append(f"t={flight.t[j]:g}: acceleration {acc[j]:.4f} > a_max {vehicle.a_max:g}")
     if scenario.floor_z is not None:
-        for i in np.nonzero(pos[:, 2] < scenario.floor_z - depth_tol)[0]:
-            out.append(f"t={flight.t[i]:g}: altitude {pos[i, 2]:.3f} below the floor")
+        for j in np.nonzero(pos[:, 2] < scenario.floor_z - depth_tol)[0]:
+            out.append(f"t={flight.t[j]:g}: altitude {pos[j, 2]:.3f} below the floor")
     if not np.all(np.isfinite(pos)) or not np.all(np.isfinite(vel)):
         out.append("non-finite state")
     return out

@@ -37,7 +37,6 @@ from planner.horizon import (
 from planner.scenario import Scenario
 from planner.visibility import build_visibility_graph
 
-
 VISIT_SLACK_M = 1e-3
 """A waypoint counts as reached within ε plus this [m]: the solver's feasibility tolerance
 lets a planned sample sit a hair outside ε."""

@@ -20,6 +20,7 @@ from matplotlib.patches import Polygon
 from planner.geometry import Polytope
 from planner.scenario import Scenario
 
+
 def colour(i: int) -> str:
     """The i-th colour of matplotlib's default cycle."""
     return f"C{i % 10}"

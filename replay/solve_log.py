@@ -291,7 +291,7 @@ class SolveRecorder:
 
 
 def _ns(t_s: float) -> int:
-    return int(round(t_s * 1e9))
+    return round(t_s * 1e9)
 
 
 def _xyz(p: Sequence[float]) -> list[float]:

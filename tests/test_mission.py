@@ -8,7 +8,7 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from planner.mission import fly_mission, flight_violations, mission_report, path_length
+from planner.mission import flight_violations, fly_mission, mission_report, path_length
 from planner.navigator import resample_plan
 from planner.scenario import load_scenario
 from planner.tasking import assign_mission
