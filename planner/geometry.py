@@ -67,7 +67,8 @@ class Polytope:
         if r == 0.0:
             return self
         if self.is_box:
-            return box(self.lo - r, self.hi + r, id=self.id, known=self.known, margin=self.margin + r)
+            return box(self.lo - r, self.hi + r, id=self.id, known=self.known,
+                       margin=self.margin + r)
         return _from_normalised(
             self.A, self.b + r, id=self.id, known=self.known, is_box=False,
             margin=self.margin + r,
