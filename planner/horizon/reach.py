@@ -1,0 +1,84 @@
+"""Boxes the vehicle can reach within the horizon: outer bounds for pruning and big-M.
+
+With ``|v| <= v_max`` and ``|a| <= a_max`` (Euclidean, so also per axis) the
+double integrator (corrected eq. 9) gives, per axis ``i`` and step ``k >= 1``:
+
+- speed:  ``p_k - p_0 = Δt (v_0 / 2 + v_1 + ... + v_{k-1} + v_k / 2)``, so
+  ``p_k - p_0 ∈ Δt v_0 / 2 ± Δt (k - 1/2) v_max`` (in 3D ``z`` uses the climb and
+  descent rates);
+- acceleration: ``p_k - p_0 - k Δt v_0 ∈ ± a_max (k Δt)² / 2``;
+- velocity: ``v_k ∈ v_0 ± k Δt a_max``, and ``|v_k,i| <= v_max``.
+
+Every bound holds for every feasible plan, so anything outside these boxes
+cannot matter to the MILP (sound pruning) and ``M`` computed over them is valid.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from numpy.typing import NDArray
+
+from planner.horizon.types import VehicleLimits
+
+FloatArray = NDArray[np.float64]
+
+
+@dataclass(frozen=True, eq=False)
+class ReachBoxes:
+    """Per-step outer bounds, row ``k`` for step ``k = 0 .. N``."""
+
+    p_lo: FloatArray
+    p_hi: FloatArray
+    v_lo: FloatArray
+    v_hi: FloatArray
+    empty: bool
+    """Some bound is empty: no plan satisfies the limits (e.g. ``|v_0| >> v_max``)."""
+
+
+def reach_boxes(
+    p0: FloatArray, v0: FloatArray, limits: VehicleLimits, dt: float, horizon: int,
+    floor_z: float | None = None,
+) -> ReachBoxes:
+    """Outer boxes of positions and velocities at steps ``0 .. N``.
+
+    ``floor_z`` raises the lower z bound for ``k >= 1`` (only pass it when ``p_0``
+    is above the floor; below it, the floor is a soft recovery constraint).
+    """
+    d = p0.shape[0]
+    k = np.arange(horizon + 1, dtype=np.float64)[:, None]
+    vmax = np.full(d, limits.v_max)
+    vmin = -vmax.copy()
+    if d == 3:
+        vmax[2] = limits.climb
+        vmin[2] = -limits.descent
+    half = np.maximum(k - 0.5, 0.0)
+    lo_v = p0 + dt * (0.5 * v0 * (k > 0) + half * vmin)
+    hi_v = p0 + dt * (0.5 * v0 * (k > 0) + half * vmax)
+    acc = 0.5 * limits.a_max * (k * dt) ** 2
+    lo_a = p0 + k * dt * v0 - acc
+    hi_a = p0 + k * dt * v0 + acc
+    p_lo = np.maximum(lo_v, lo_a)
+    p_hi = np.minimum(hi_v, hi_a)
+    if floor_z is not None and d == 3:
+        p_lo[1:, 2] = np.maximum(p_lo[1:, 2], floor_z)
+    dv = k * dt * limits.a_max
+    v_lo = np.maximum(v0 - dv, vmin)
+    v_hi = np.minimum(v0 + dv, vmax)
+    v_lo[0] = v0
+    v_hi[0] = v0
+    p_lo[0] = p0
+    p_hi[0] = p0
+    empty = bool(np.any(p_lo[1:] > p_hi[1:]) or np.any(v_lo[1:] > v_hi[1:]))
+    return ReachBoxes(p_lo, p_hi, v_lo, v_hi, empty)
+
+
+def box_min_dot(a: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Row-wise ``min over the box [lo, hi] of a . p`` for ``(n, d)`` arrays."""
+    return np.asarray(np.sum(np.where(a > 0.0, a * lo, a * hi), axis=-1))
+
+
+def box_max_dot(a: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
+    """Row-wise ``max over the box [lo, hi] of a . p``."""
+    return np.asarray(np.sum(np.where(a > 0.0, a * hi, a * lo), axis=-1))
