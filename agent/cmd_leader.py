@@ -1,0 +1,109 @@
+"""``skein leader``: split the waypoints between the live UAVs, watch them, reassign on loss."""
+
+from __future__ import annotations
+
+import argparse
+import json
+from pathlib import Path
+from typing import TYPE_CHECKING, Any
+
+if TYPE_CHECKING:
+    from agent.leader import LeaderSettings
+
+HELP = ("run the leader: wait for the fleet, assign the waypoints, reassign when a UAV is lost, "
+        "command hold (or land) when every waypoint is visited")
+
+DEFAULT_SWARM = "skein"
+EXIT_INCOMPLETE = 1
+EXIT_TERMINATED = 143
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("scenario", type=Path, help="scenario file (YAML or JSON)")
+    p.add_argument("--zenoh", type=Path, metavar="FILE",
+                   help="zenoh config file (JSON5, JSON or YAML); default: zenoh's defaults "
+                        "(peer mode, multicast scouting)")
+    p.add_argument("--swarm", default=DEFAULT_SWARM, metavar="NAME",
+                   help=f"swarm name: keys live under skein/NAME/ (default {DEFAULT_SWARM})")
+    p.add_argument("--land", action="store_true",
+                   help="land every UAV when the mission is complete (default: hold)")
+    p.add_argument("--fleet-timeout", type=float, default=60.0, metavar="S",
+                   help="wait at most S seconds for every UAV, then fly with those ready "
+                        "(default 60)")
+    p.add_argument("--stale-after", type=float, default=3.0, metavar="S",
+                   help="a UAV whose state is older than S seconds is lost (default 3)")
+    p.add_argument("--rebuild-window", type=float, default=2.0, metavar="S",
+                   help="joining a mission in progress, listen S seconds before reassigning "
+                        "(default 2)")
+    p.add_argument("--summary", type=Path, metavar="FILE.json",
+                   help="write the leader's summary (visits, epochs, mission time) here")
+
+
+def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
+    from agent.leader import LeaderSettings, LeaderSettingsError
+    from comms.messages import Command
+    from planner.fields import ScenarioError
+
+    try:
+        return LeaderSettings(
+            fleet_timeout_s=args.fleet_timeout,
+            stale_after_s=args.stale_after,
+            rebuild_window_s=args.rebuild_window,
+            final_command=Command.LAND if args.land else Command.HOLD,
+        )
+    except LeaderSettingsError as exc:
+        raise ScenarioError("leader settings", str(exc)) from None
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+
+    from agent.leader_runtime import LeaderResult, run_leader
+    from comms.config import CommsConfigError
+    from comms.keys import KeyExprError, validate_id
+    from comms.session import SwarmSession
+    from planner.fields import ScenarioError
+    from planner.scenario import load_scenario
+
+    scenario = load_scenario(args.scenario)
+    settings = settings_from_args(args)
+    try:
+        validate_id(args.swarm, "--swarm")
+        config: Any = args.zenoh if args.zenoh is not None else {}
+        session = SwarmSession.open(config, args.swarm)
+    except (CommsConfigError, KeyExprError) as exc:
+        raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "--swarm",
+                            str(exc)) from None
+
+    def log(line: str) -> None:
+        print(line, flush=True)
+
+    async def main() -> LeaderResult | None:
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+        if task is not None:
+            loop.add_signal_handler(signal.SIGTERM, task.cancel)
+        try:
+            return await run_leader(scenario, session, settings, log=log)
+        except asyncio.CancelledError:
+            return None
+
+    try:
+        result = asyncio.run(main())
+    finally:
+        session.close()
+    if result is None:
+        log("leader terminated")
+        return EXIT_TERMINATED
+    summary = result.summary
+    if args.summary is not None:
+        args.summary.parent.mkdir(parents=True, exist_ok=True)
+        document = {**summary.to_json(), "dropped_messages": result.dropped_messages}
+        args.summary.write_text(json.dumps(document, indent=1) + "\n")
+    time_text = "-" if summary.mission_time_s is None else f"{summary.mission_time_s:.1f} s"
+    log(f"summary: {len(summary.visited)}/{summary.waypoints} waypoints visited, "
+        f"{len(summary.epochs)} epochs, mission time {time_text}, "
+        f"{result.dropped_messages} malformed messages dropped, "
+        f"{len(summary.duplicate_visits)} duplicate visits")
+    return 0 if result.completed else EXIT_INCOMPLETE

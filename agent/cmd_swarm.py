@@ -1,0 +1,185 @@
+"""``skein swarm``: the leader, one agent and one simulated vehicle per UAV, on this machine."""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+from typing import TYPE_CHECKING, TextIO
+
+if TYPE_CHECKING:
+    from agent.swarm_monitor import SwarmMonitor
+
+HELP = ("fly the whole swarm on this machine: the leader, one agent and one simulated vehicle "
+        "per UAV as separate processes, over zenoh and MAVLink on loopback")
+
+REFRESH_S = 1.0
+PLAIN_PERIOD_S = 5.0
+EXIT_INCOMPLETE = 1
+EXIT_TERMINATED = 143
+_NOISE = ("Running HiGHS", "Includes third-party", "Copyright (c)")
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    from agent.swarm import DEFAULT_SWARM
+
+    p.add_argument("scenario", type=Path, help="scenario file (YAML or JSON)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="run the vehicles and the agents X times faster than real time "
+                        "(default 1)")
+    p.add_argument("--out", type=Path, metavar="DIR",
+                   help="configs, logs, recordings, summary.json and the plot go here "
+                        "(default out/swarm-<scenario>)")
+    p.add_argument("--swarm", default=DEFAULT_SWARM, metavar="NAME",
+                   help=f"swarm name (zenoh keys under skein/NAME/; default {DEFAULT_SWARM})")
+    p.add_argument("--land", action="store_true", help="land at the end (default: hold)")
+    p.add_argument("--timeout", type=float, default=600.0, metavar="S",
+                   help="give up if the mission is not complete after S seconds (default 600)")
+    p.add_argument("--fleet-timeout", type=float, default=60.0, metavar="S",
+                   help="the leader waits at most S seconds for every agent (default 60)")
+    p.add_argument("--no-record", action="store_true", help="agents do not record MCAP files")
+    p.add_argument("--no-offline", action="store_true",
+                   help="skip the offline plan of the same assignment in the summary")
+    p.add_argument("--no-plot", action="store_true", help="do not draw the flown tracks")
+
+
+class LogTail:
+    """New complete lines of a growing file."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self._offset = 0
+        self._partial = b""
+
+    def lines(self) -> list[str]:
+        try:
+            with self.path.open("rb") as f:
+                f.seek(self._offset)
+                data = f.read()
+        except FileNotFoundError:
+            return []
+        self._offset += len(data)
+        data = self._partial + data
+        *complete, self._partial = data.split(b"\n")
+        return [line.decode(errors="replace").rstrip() for line in complete]
+
+
+class Display:
+    """The live progress: a table redrawn in place on a terminal, else a line now and then
+    (and whenever the visited count or the epoch changes). Leader messages scroll above."""
+
+    def __init__(self, stream: TextIO, time_scale: float, *, tty: bool | None = None) -> None:
+        self.stream = stream
+        self.time_scale = time_scale
+        self.tty = stream.isatty() if tty is None else tty
+        self._drawn = 0
+        self._last_plain: tuple[float, int, int] | None = None
+
+    def update(self, monitor: SwarmMonitor, elapsed_s: float, messages: list[str]) -> None:
+        from agent.swarm_monitor import render_line, render_status
+
+        messages = [m for m in messages if m and not m.startswith(_NOISE)]
+        if self.tty:
+            if self._drawn:
+                self.stream.write(f"\x1b[{self._drawn}F\x1b[J")
+            for m in messages:
+                self.stream.write(f"leader: {m}\n")
+            table = render_status(monitor, elapsed_s, self.time_scale)
+            self.stream.write("\n".join(table) + "\n")
+            self._drawn = len(table)
+        else:
+            for m in messages:
+                self.stream.write(f"leader: {m}\n")
+            key = (len(monitor.visited), monitor.epoch)
+            last = self._last_plain
+            if last is None or (last[1], last[2]) != key or \
+                    elapsed_s - last[0] >= PLAIN_PERIOD_S:
+                self._last_plain = (elapsed_s, *key)
+                self.stream.write(render_line(monitor, elapsed_s, self.time_scale) + "\n")
+        self.stream.flush()
+
+
+def run(args: argparse.Namespace) -> int:
+    import asyncio
+    import signal
+    import time
+
+    from agent.swarm import LocalSwarm, SwarmError, SwarmOptions
+    from planner.fields import ScenarioError
+
+    out_dir = args.out if args.out is not None else Path("out") / f"swarm-{args.scenario.stem}"
+    if not args.timeout > 0:
+        raise ScenarioError("--timeout", f"must be > 0, got {args.timeout:g}")
+    try:
+        options = SwarmOptions(
+            scenario=args.scenario, out_dir=out_dir, time_scale=args.time_scale,
+            swarm=args.swarm, land=args.land, fleet_timeout_s=args.fleet_timeout,
+            record=not args.no_record)
+    except SwarmError as exc:
+        raise ScenarioError("options", str(exc)) from None
+
+    def say(line: str) -> None:
+        print(line, flush=True)
+
+    terminated = False
+
+    async def main() -> int:
+        nonlocal terminated
+        task = asyncio.current_task()
+        loop = asyncio.get_running_loop()
+
+        def on_sigterm() -> None:
+            nonlocal terminated
+            terminated = True
+            if task is not None:
+                task.cancel()
+
+        loop.add_signal_handler(signal.SIGTERM, on_sigterm)
+        swarm = LocalSwarm(options, log=say)
+        display = Display(sys.stdout, options.time_scale)
+        say(f"swarm {options.swarm}: {len(swarm.uav_ids)} UAVs, "
+            f"{len(swarm.scenario.waypoints)} waypoints, time scale {options.time_scale:g}; "
+            f"logs in {out_dir / 'logs'}")
+        async with swarm:
+            t0 = time.monotonic()
+            tails: dict[str, LogTail] = {}
+
+            async def show() -> None:
+                while True:
+                    leader = swarm.leader
+                    if leader is not None and leader.name not in tails:
+                        tails[leader.name] = LogTail(leader.log_path)
+                    lines = [line for tail in tails.values() for line in tail.lines()]
+                    display.update(swarm.monitor, time.monotonic() - t0, lines)
+                    await asyncio.sleep(REFRESH_S)
+
+            shower = asyncio.create_task(show())
+            try:
+                code = await swarm.wait_leader(args.timeout)
+            except SwarmError as exc:
+                say(f"error: {exc}")
+                code = None
+            except asyncio.CancelledError:
+                say("interrupted: stopping every child")
+                raise
+            finally:
+                shower.cancel()
+                await asyncio.gather(shower, return_exceptions=True)
+            display.update(swarm.monitor, time.monotonic() - t0,
+                           [line for tail in tails.values() for line in tail.lines()])
+            say("stopping the agents and the vehicles; "
+                + ("comparing with the offline plan" if not args.no_offline else ""))
+            report = await swarm.finish(offline=not args.no_offline, plot=not args.no_plot,
+                                        leader_exit=code)
+        for line in report.lines():
+            say(line)
+        say(f"summary: {out_dir / 'summary.json'}")
+        return 0 if code == 0 and report.ok else EXIT_INCOMPLETE
+
+    try:
+        return asyncio.run(main())
+    except asyncio.CancelledError:
+        if terminated:
+            say("terminated: every child stopped")
+            return EXIT_TERMINATED
+        raise

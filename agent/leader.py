@@ -1,0 +1,616 @@
+"""The leader: splits the waypoints between the live UAVs, watches them, reassigns on loss.
+
+Agents publish their state (with every waypoint they visited), visit reports and a
+liveliness token; the leader publishes one Assignment per UAV under a mission epoch and
+re-sends it at 1 Hz (zenoh keeps nothing for late joiners).
+
+`LeaderCore` holds every decision and no I/O: events come in with `now` (seconds on a
+monotonic clock), and `tick(now, stamp_ns)` returns an `Outbox` of what to publish, what
+to print, and at most one `AssignRequest`. The request is solved off the event loop by
+`solve_request` (the task assignment of planner.tasking, pure but up to seconds long) and
+handed back with `on_routes` (agent.leader_routes). `agent.leader_runtime.run_leader` is
+the asyncio runtime around the core.
+
+Decisions:
+
+- Fleet: a UAV is *present* while its liveliness token is alive, its latest state is
+  younger than `stale_after_s`, and it has not been in failsafe for `failsafe_grace_s`.
+  It is *ready* to be given waypoints when present and in a flying-capable mode.
+- Start: the first assignment is made when every scenario UAV is ready, or after
+  `fleet_timeout_s` with those ready. A leader that sees states with an epoch > 0 joined
+  a mission in progress (it was restarted): it listens `rebuild_window_s`, takes the union
+  of the visited waypoints and an epoch above every one seen, and reassigns the rest.
+- Reassignment: a fleet member no longer present is dropped (and told to hold), a ready
+  UAV outside the fleet joins; the unvisited waypoints are split again, from the current
+  positions, under a new epoch. Each UAV keeps, first, the waypoint it is flying to, so
+  that a reassignment never sends two UAVs to the waypoint one of them is about to reach.
+- A waypoint visited by a UAV other than the one it is assigned to (a report that
+  crossed a reassignment) is struck from the other's route under a new epoch.
+- When every waypoint is visited, every present UAV is commanded to hold (or land) under
+  a new epoch; the command is re-sent until each acknowledges it in its state (or
+  `finish_timeout_s`), then the leader is done.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass, field
+from enum import StrEnum
+
+from comms.messages import (
+    AgentMode,
+    AssignedWaypoint,
+    Assignment,
+    Command,
+    ObstacleDiscovered,
+    UavState,
+    WaypointVisited,
+)
+from planner.scenario import Scenario
+
+DEFAULT_LEADER_ID = "leader"
+
+#: Modes in which an agent can be given waypoints.
+READY_MODES = frozenset(
+    {AgentMode.IDLE, AgentMode.TAKING_OFF, AgentMode.FLYING, AgentMode.HOLDING}
+)
+
+
+class LeaderSettingsError(ValueError):
+    """A leader setting is out of its range."""
+
+
+@dataclass(frozen=True)
+class LeaderSettings:
+    """How the leader waits, watches and finishes. Times are seconds of the leader's clock."""
+
+    leader_id: str = DEFAULT_LEADER_ID
+    """Id written in every Assignment."""
+    fleet_timeout_s: float = 60.0
+    """Longest wait for the whole fleet before flying with the UAVs that are ready (> 0)."""
+    stale_after_s: float = 3.0
+    """A UAV whose latest state is older than this is lost (> 0)."""
+    failsafe_grace_s: float = 3.0
+    """A UAV in failsafe mode for longer than this is lost (>= 0)."""
+    rebuild_window_s: float = 2.0
+    """How long a leader joining a mission in progress listens before reassigning (>= 0)."""
+    republish_period_s: float = 1.0
+    """Period of re-sending the current assignments (> 0): zenoh keeps no late-joiner copy."""
+    obstacle_republish_period_s: float = 5.0
+    """Period of re-sending the leader's obstacle map (> 0)."""
+    final_command: Command = Command.HOLD
+    """What the fleet is told when the mission is complete: hold or land."""
+    finish_timeout_s: float = 5.0
+    """Longest re-sending of the final command before the leader is done anyway (>= 0)."""
+    keep_next_waypoint: bool = True
+    """On reassignment each UAV keeps the waypoint it is flying to as its first."""
+
+    def __post_init__(self) -> None:
+        positive = ("fleet_timeout_s", "stale_after_s", "republish_period_s",
+                    "obstacle_republish_period_s")
+        non_negative = ("failsafe_grace_s", "rebuild_window_s", "finish_timeout_s")
+        for name in positive:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value > 0):
+                raise LeaderSettingsError(f"{name} must be a finite number > 0, got {value!r}")
+        for name in non_negative:
+            value = getattr(self, name)
+            if not (math.isfinite(value) and value >= 0):
+                raise LeaderSettingsError(f"{name} must be a finite number >= 0, got {value!r}")
+        if self.final_command is Command.FLY:
+            raise LeaderSettingsError("final_command must be hold or land, not fly")
+
+
+class Phase(StrEnum):
+    WAITING = "waiting"  # for the fleet (or, restarted, listening to the mission in progress)
+    FLYING = "flying"  # assignments out, watching visits and the fleet
+    FINISHING = "finishing"  # every waypoint visited; re-sending the final command
+    DONE = "done"
+
+
+@dataclass(frozen=True)
+class AssignRequest:
+    """A task assignment to solve: split `waypoint_ids` between `uav_ids` starting at
+    `starts` (current positions, or the position of the waypoint a UAV keeps, `pinned`)."""
+
+    uav_ids: tuple[str, ...]
+    starts: Mapping[str, tuple[float, ...]]
+    waypoint_ids: tuple[str, ...]
+    pinned: Mapping[str, str]
+    reason: str
+    number: int
+    """Sequence number of the request, to match its result."""
+
+
+@dataclass(frozen=True)
+class VisitRecord:
+    """The first report of a waypoint's visit."""
+
+    waypoint_id: str
+    uav_id: str
+    mission_epoch: int
+    seen_at: float
+    """Leader's clock when the leader first learned of it."""
+
+
+@dataclass
+class Outbox:
+    """What one `tick` asks the runtime to do."""
+
+    assignments: list[Assignment] = field(default_factory=list)
+    obstacles: list[ObstacleDiscovered] = field(default_factory=list)
+    request: AssignRequest | None = None
+    log: list[str] = field(default_factory=list)
+    done: bool = False
+
+
+@dataclass
+class UavView:
+    """What the leader knows of one UAV."""
+
+    uav_id: str
+    token: bool = False
+    state: UavState | None = None
+    state_at: float | None = None
+    failsafe_since: float | None = None
+
+
+@dataclass(frozen=True)
+class Reassignment:
+    """One published epoch, for the report."""
+
+    epoch: int
+    at: float
+    reason: str
+    routes: Mapping[str, tuple[str, ...]]
+    command: Command
+
+
+class LeaderCore:
+    """The leader's decisions; see the module docstring. No sockets, no clocks."""
+
+    def __init__(self, scenario: Scenario, settings: LeaderSettings, now: float) -> None:
+        self.scenario = scenario
+        self.settings = settings
+        self.started_at = now
+        self.phase = Phase.WAITING
+        self.views: dict[str, UavView] = {v.id: UavView(v.id) for v in scenario.vehicles}
+        self._positions = {w.id: tuple(float(x) for x in w.position) for w in scenario.waypoints}
+        self.visits: dict[str, VisitRecord] = {}
+        self.duplicate_visits: list[tuple[str, str]] = []
+        """(waypoint id, UAV id) of every visit by a UAV other than the first visitor."""
+        self.epoch = 0
+        self.max_seen_epoch = 0
+        self.fleet: tuple[str, ...] = ()
+        self.routes: dict[str, tuple[str, ...]] = {}
+        self.current: dict[str, Assignment] = {}
+        self.history: list[Reassignment] = []
+        self.obstacles: dict[str, ObstacleDiscovered] = {}
+        self.obstacle_map_version = 0
+        self.first_assigned_at: float | None = None
+        self.completed_at: float | None = None
+        self.unknown_reports = 0
+        self.joined_in_progress = False
+        """Restarted: this leader did not see the mission start."""
+        self._in_progress_since: float | None = None
+        self._pending: AssignRequest | None = None
+        self._result: tuple[AssignRequest, dict[str, list[str]], str | None] | None = None
+        self._requests = 0
+        self._last_publish: float | None = None
+        self._last_obstacle_publish: float | None = None
+        self._new_obstacles: list[ObstacleDiscovered] = []
+        self._finish_at: float | None = None
+        self._log: list[str] = []
+        self._strip_needed = False
+        self._waiting_logged = False
+
+    # --- events ---------------------------------------------------------------------
+
+    def on_token(self, uav_id: str, alive: bool, now: float) -> None:
+        """A UAV's liveliness token appeared or went."""
+        view = self.views.get(uav_id)
+        if view is None:
+            self._unknown(f"token of unknown UAV {uav_id!r}")
+            return
+        view.token = alive
+
+    def on_state(self, state: UavState, now: float) -> None:
+        view = self.views.get(state.uav_id)
+        if view is None:
+            self._unknown(f"state of unknown UAV {state.uav_id!r}")
+            return
+        view.state = state
+        view.state_at = now
+        if state.mode is AgentMode.FAILSAFE:
+            if view.failsafe_since is None:
+                view.failsafe_since = now
+        else:
+            view.failsafe_since = None
+        if state.mission_epoch > self.max_seen_epoch:
+            self.max_seen_epoch = state.mission_epoch
+        if state.mission_epoch > 0 and self._in_progress_since is None and self.epoch == 0:
+            self._in_progress_since = now
+        for waypoint_id in state.visited_waypoint_ids:
+            self._visit(waypoint_id, state.uav_id, state.mission_epoch, now)
+
+    def on_visit(self, visit: WaypointVisited, now: float) -> None:
+        if visit.uav_id not in self.views:
+            self._unknown(f"visit by unknown UAV {visit.uav_id!r}")
+            return
+        self.max_seen_epoch = max(self.max_seen_epoch, visit.mission_epoch)
+        self._visit(visit.waypoint_id, visit.uav_id, visit.mission_epoch, now)
+
+    def on_obstacle(self, report: ObstacleDiscovered, now: float) -> None:
+        """A UAV discovered an obstacle: add it to the leader's map (idempotent by id)."""
+        if report.obstacle_id in self.obstacles:
+            return
+        self.obstacle_map_version += 1
+        entry = ObstacleDiscovered(
+            reporter_id=self.settings.leader_id,
+            obstacle_id=report.obstacle_id,
+            obstacle_map_version=self.obstacle_map_version,
+            stamp_ns=report.stamp_ns,
+            geometry=report.geometry,
+        )
+        self.obstacles[report.obstacle_id] = entry
+        self._new_obstacles.append(entry)
+        self._log.append(f"obstacle {report.obstacle_id} reported by {report.reporter_id}: "
+                         f"obstacle map version {self.obstacle_map_version}")
+
+    def on_routes(
+        self,
+        request: AssignRequest,
+        routes: Mapping[str, Sequence[str]],
+        now: float,
+        error: str | None = None,
+    ) -> None:
+        """The solved request (`error` says why a fallback produced `routes`, if one did).
+        Applied at the next `tick`."""
+        self._result = (request, {u: list(r) for u, r in routes.items()}, error)
+
+    def _unknown(self, what: str) -> None:
+        self.unknown_reports += 1
+        if self.unknown_reports == 1:
+            self._log.append(f"ignoring {what} (not in the scenario); further ones counted")
+
+    def _visit(self, waypoint_id: str, uav_id: str, epoch: int, now: float) -> None:
+        if waypoint_id not in self._positions:
+            self._unknown(f"visit of unknown waypoint {waypoint_id!r}")
+            return
+        first = self.visits.get(waypoint_id)
+        if first is None:
+            self.visits[waypoint_id] = VisitRecord(waypoint_id, uav_id, epoch, now)
+            self._log.append(f"{waypoint_id} visited by {uav_id} "
+                             f"({len(self.visits)}/{len(self._positions)})")
+            owner = next((u for u, r in self.routes.items() if waypoint_id in r), None)
+            if owner is not None and owner != uav_id:
+                self._strip_needed = True
+        elif first.uav_id != uav_id and (waypoint_id, uav_id) not in self.duplicate_visits:
+            self.duplicate_visits.append((waypoint_id, uav_id))
+            self._log.append(f"warning: {waypoint_id} visited again, by {uav_id} "
+                             f"(first by {first.uav_id})")
+
+    # --- queries --------------------------------------------------------------------
+
+    @property
+    def done(self) -> bool:
+        return self.phase is Phase.DONE
+
+    @property
+    def unvisited(self) -> tuple[str, ...]:
+        """Waypoints not yet visited, in scenario order."""
+        return tuple(w for w in self._positions if w not in self.visits)
+
+    @property
+    def complete(self) -> bool:
+        return not self.unvisited
+
+    def present(self, uav_id: str, now: float) -> bool:
+        return self.loss_reason(uav_id, now) is None
+
+    def loss_reason(self, uav_id: str, now: float) -> str | None:
+        """Why a UAV does not count as present, or None if it does."""
+        view = self.views[uav_id]
+        if not view.token:
+            return "liveliness token gone" if view.state is not None else "no liveliness token"
+        if view.state is None or view.state_at is None:
+            return "no state yet"
+        age = now - view.state_at
+        if age > self.settings.stale_after_s:
+            return f"state stale for {age:.1f} s"
+        if view.failsafe_since is not None and \
+                now - view.failsafe_since > self.settings.failsafe_grace_s:
+            return f"in failsafe for {now - view.failsafe_since:.1f} s"
+        return None
+
+    def ready(self, uav_id: str, now: float) -> bool:
+        view = self.views[uav_id]
+        return self.present(uav_id, now) and view.state is not None \
+            and view.state.mode in READY_MODES
+
+    def ready_uavs(self, now: float) -> tuple[str, ...]:
+        return tuple(u for u in self.views if self.ready(u, now))
+
+    # --- decisions ------------------------------------------------------------------
+
+    def tick(self, now: float, stamp_ns: int) -> Outbox:
+        """Decide, and return what to publish and print now."""
+        out = Outbox()
+        if self.phase is not Phase.DONE:
+            self._apply_result(now, stamp_ns)
+            if self.phase is Phase.WAITING:
+                self._tick_waiting(now, stamp_ns, out)
+            elif self.phase is Phase.FLYING:
+                self._tick_flying(now, stamp_ns, out)
+            if self.phase is Phase.FINISHING:
+                self._tick_finishing(now)
+            self._republish(now, out)
+        out.log, self._log = self._log, []
+        out.done = self.phase is Phase.DONE
+        return out
+
+    def _tick_waiting(self, now: float, stamp_ns: int, out: Outbox) -> None:
+        ready = self.ready_uavs(now)
+        if self._in_progress_since is not None:
+            if now - self._in_progress_since < self.settings.rebuild_window_s:
+                return
+            if self.complete:
+                self.joined_in_progress = True
+                self._log.append("joined a mission in progress with every waypoint visited")
+                self._finish(now, stamp_ns)
+                return
+            self.joined_in_progress = True
+            reason = (f"joined a mission in progress (epochs up to {self.max_seen_epoch}, "
+                      f"{len(self.visits)} waypoints visited)")
+        elif len(ready) == len(self.views):
+            reason = "fleet ready"
+        elif now - self.started_at >= self.settings.fleet_timeout_s and ready:
+            missing = [u for u in self.views if u not in ready]
+            reason = f"fleet timeout, flying without {', '.join(missing)}"
+        else:
+            if now - self.started_at >= self.settings.fleet_timeout_s and \
+                    not self._waiting_logged:
+                self._waiting_logged = True
+                self._log.append("fleet timeout with no UAV ready: still waiting")
+            return
+        if not ready:
+            return
+        self.phase = Phase.FLYING
+        self._request(ready, now, reason, out)
+
+    def _tick_flying(self, now: float, stamp_ns: int, out: Outbox) -> None:
+        if self.complete:
+            if self._pending is None:
+                self._finish(now, stamp_ns)
+            return
+        if self._pending is not None:
+            return
+        lost = {u: r for u in self.fleet if (r := self.loss_reason(u, now)) is not None}
+        joined = [u for u in self.ready_uavs(now) if u not in self.fleet]
+        if lost or joined:
+            staying = [u for u in self.views
+                       if (u in self.fleet and u not in lost) or u in joined]
+            parts = [f"{u} lost ({r})" for u, r in lost.items()]
+            parts += [f"{u} joined" for u in joined]
+            reason = "; ".join(parts)
+            if not staying:
+                self._drop_all(now, stamp_ns, reason)
+                return
+            self._request(tuple(staying), now, reason, out)
+        elif self._strip_needed:
+            self._strip_needed = False
+            routes = {u: tuple(w for w in r if w not in self.visits or
+                               self.visits[w].uav_id == u)
+                      for u, r in self.routes.items()}
+            if routes != self.routes:
+                self._publish_epoch(routes, now, stamp_ns,
+                                    "a waypoint was visited by another UAV than its assignee")
+
+    def _drop_all(self, now: float, stamp_ns: int, reason: str) -> None:
+        """Every fleet member is gone: tell them to hold and wait for any to come back."""
+        self._publish_epoch({}, now, stamp_ns, reason)
+        self._log.append("no UAV left to fly the remaining waypoints: waiting for one to join")
+
+    def _tick_finishing(self, now: float) -> None:
+        acked = all(
+            not self.views[u].token or (s := self.views[u].state) is None
+            or s.mission_epoch >= self.epoch
+            for u in self.current
+        )
+        if self._finish_at is not None and (
+            acked or now - self._finish_at >= self.settings.finish_timeout_s
+        ):
+            if not acked:
+                self._log.append("final command not acknowledged by every UAV in time")
+            self.phase = Phase.DONE
+
+    def _finish(self, now: float, stamp_ns: int) -> None:
+        self.completed_at = now
+        self._finish_at = now
+        self.phase = Phase.FINISHING
+        command = self.settings.final_command
+        targets = tuple(u for u, v in self.views.items() if v.token)
+        self.epoch = max(self.epoch, self.max_seen_epoch) + 1
+        self.fleet = ()
+        self.routes = {}
+        self.current = {u: self._assignment(u, command, (), stamp_ns) for u in targets}
+        self.history.append(Reassignment(self.epoch, now, "mission complete", {}, command))
+        elapsed = "" if self.first_assigned_at is None or self.joined_in_progress else \
+            f" {now - self.first_assigned_at:.1f} s after the first assignment"
+        self._log.append(f"epoch {self.epoch}: mission complete, {len(self.visits)} waypoints "
+                         f"visited{elapsed}; commanding {command.value} to "
+                         f"{', '.join(targets) or 'nobody'}")
+        self._last_publish = None  # publish at once
+
+    def _request(self, uavs: Sequence[str], now: float, reason: str, out: Outbox) -> None:
+        pinned: dict[str, str] = {}
+        starts: dict[str, tuple[float, ...]] = {}
+        for u in uavs:
+            state = self.views[u].state
+            if state is None:
+                continue
+            starts[u] = tuple(state.position_enu_m)
+            keep = self._kept_waypoint(u, state)
+            if keep is not None and keep not in pinned.values():
+                pinned[u] = keep
+                starts[u] = self._positions[keep]
+        waypoints = tuple(w for w in self.unvisited if w not in pinned.values())
+        self._requests += 1
+        request = AssignRequest(tuple(starts), starts, waypoints, pinned, reason, self._requests)
+        self._pending = request
+        out.request = request
+
+    def _kept_waypoint(self, uav_id: str, state: UavState) -> str | None:
+        if not self.settings.keep_next_waypoint or state.mode is not AgentMode.FLYING:
+            return None
+        w = state.next_waypoint_id
+        if w is None or w not in self._positions or w in self.visits:
+            return None
+        if self.routes and w not in self.routes.get(uav_id, ()):
+            return None  # flying to a waypoint of an epoch it is no longer part of
+        return w
+
+    def _apply_result(self, now: float, stamp_ns: int) -> None:
+        if self._result is None:
+            return
+        request, routes, error = self._result
+        self._result = None
+        if self._pending is None or request.number != self._pending.number:
+            return
+        self._pending = None
+        if self.complete:
+            return  # every waypoint was visited meanwhile: the next tick finishes
+        if error is not None:
+            self._log.append(f"task assignment failed ({error}): fell back to nearest-first")
+        gone = [u for u in request.uav_ids if not self.present(u, now)]
+        if gone:
+            self._log.append(f"discarding the assignment for {', '.join(request.uav_ids)}: "
+                             f"{', '.join(gone)} lost meanwhile")
+            return  # the next tick requests again
+        clean = {u: tuple(w for w in routes.get(u, ()) if w not in self.visits)
+                 for u in request.uav_ids}
+        self._publish_epoch(clean, now, stamp_ns, request.reason)
+
+    def _publish_epoch(
+        self, routes: Mapping[str, tuple[str, ...]], now: float, stamp_ns: int, reason: str
+    ) -> None:
+        """Make `routes` the current assignment under a new epoch; UAVs that are not in it
+        but have a token are told to hold."""
+        self.epoch = max(self.epoch, self.max_seen_epoch) + 1
+        self.fleet = tuple(routes)
+        self.routes = dict(routes)
+        current = {u: self._assignment(u, Command.FLY, r, stamp_ns) for u, r in routes.items()}
+        held = [u for u, v in self.views.items() if u not in routes and v.token]
+        for u in held:
+            current[u] = self._assignment(u, Command.HOLD, (), stamp_ns)
+        self.current = current
+        if self.first_assigned_at is None and routes:
+            self.first_assigned_at = now
+        self.history.append(Reassignment(self.epoch, now, reason, dict(routes), Command.FLY))
+        text = "; ".join(f"{u}: {' '.join(r) or '-'}" for u, r in routes.items())
+        self._log.append(f"epoch {self.epoch} ({reason}): {text}"
+                         + (f"; hold: {', '.join(held)}" if held else ""))
+        self._last_publish = None  # publish at once
+
+    def _assignment(
+        self, uav_id: str, command: Command, route: Sequence[str], stamp_ns: int
+    ) -> Assignment:
+        return Assignment(
+            mission_epoch=self.epoch,
+            leader_id=self.settings.leader_id,
+            uav_id=uav_id,
+            command=command,
+            waypoints=tuple(AssignedWaypoint(waypoint_id=w, position_enu_m=self._positions[w])
+                            for w in route),
+            obstacle_map_version=self.obstacle_map_version,
+            stamp_ns=stamp_ns,
+        )
+
+    def _republish(self, now: float, out: Outbox) -> None:
+        if self.current and (self._last_publish is None or
+                             now - self._last_publish >= self.settings.republish_period_s):
+            self._last_publish = now
+            out.assignments.extend(self.current.values())
+        if self._new_obstacles:
+            out.obstacles.extend(self._new_obstacles)
+            self._new_obstacles = []
+            self._last_obstacle_publish = now
+        elif self.obstacles and (self._last_obstacle_publish is None or now -
+                                 self._last_obstacle_publish >=
+                                 self.settings.obstacle_republish_period_s):
+            self._last_obstacle_publish = now
+            out.obstacles.extend(self.obstacles.values())
+
+    # --- report ---------------------------------------------------------------------
+
+    def mission_time_s(self) -> float | None:
+        """From the first assignment to the last first visit (leader's clock); None for a
+        leader that joined a mission in progress (it did not see the start)."""
+        if self.first_assigned_at is None or not self.complete or self.joined_in_progress:
+            return None
+        return max(v.seen_at for v in self.visits.values()) - self.first_assigned_at
+
+    def summary(self) -> LeaderSummary:
+        return LeaderSummary(
+            complete=self.complete,
+            waypoints=len(self._positions),
+            visited={w: v.uav_id for w, v in self.visits.items()},
+            duplicate_visits=tuple(self.duplicate_visits),
+            epochs=tuple(self.history),
+            final_epoch=self.epoch,
+            mission_time_s=self.mission_time_s(),
+            obstacle_map_version=self.obstacle_map_version,
+            unknown_reports=self.unknown_reports,
+            started_at=self.started_at,
+        )
+
+
+@dataclass(frozen=True)
+class LeaderSummary:
+    """The outcome of a leader run."""
+
+    complete: bool
+    waypoints: int
+    visited: Mapping[str, str]
+    """Waypoint id → UAV that visited it first."""
+    duplicate_visits: tuple[tuple[str, str], ...]
+    """(waypoint, UAV) of visits after the first by another UAV."""
+    epochs: tuple[Reassignment, ...]
+    final_epoch: int
+    mission_time_s: float | None
+    obstacle_map_version: int
+    unknown_reports: int
+    started_at: float
+
+    def to_json(self) -> dict[str, object]:
+        return {
+            "complete": self.complete,
+            "waypoints": self.waypoints,
+            "visited": dict(self.visited),
+            "duplicate_visits": [list(d) for d in self.duplicate_visits],
+            "epochs": [{"epoch": h.epoch, "t_s": round(h.at - self.started_at, 3),
+                        "reason": h.reason, "command": h.command.value,
+                        "routes": {u: list(r) for u, r in h.routes.items()}}
+                       for h in self.epochs],
+            "final_epoch": self.final_epoch,
+            "mission_time_s": self.mission_time_s,
+            "obstacle_map_version": self.obstacle_map_version,
+            "unknown_reports": self.unknown_reports,
+        }
+
+
+__all__ = [
+    "DEFAULT_LEADER_ID",
+    "READY_MODES",
+    "AssignRequest",
+    "LeaderCore",
+    "LeaderSettings",
+    "LeaderSettingsError",
+    "LeaderSummary",
+    "Outbox",
+    "Phase",
+    "Reassignment",
+    "UavView",
+    "VisitRecord",
+]

@@ -1,0 +1,119 @@
+"""The leader's asyncio runtime: zenoh in, `LeaderCore` decisions, zenoh out.
+
+Subscriptions (states, visits, obstacle reports) and the liveliness watch feed the core
+on the event loop's thread; `tick` runs every `tick_s` and right after every event that
+may need an answer; task assignments are solved in a worker thread.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import time
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+from agent.leader import AssignRequest, LeaderCore, LeaderSettings, LeaderSummary
+from agent.leader_routes import solve_request
+from comms.keys import KeyKind
+from comms.messages import ObstacleDiscovered, UavState, WaypointVisited
+from planner.scenario import Scenario
+
+if TYPE_CHECKING:
+    from comms.liveliness import LivelinessEvent
+    from comms.session import Received, SwarmSession
+
+
+@dataclass
+class LeaderResult:
+    """How a leader run ended."""
+
+    summary: LeaderSummary
+    dropped_messages: int
+    completed: bool
+
+
+async def run_leader(
+    scenario: Scenario,
+    session: SwarmSession,
+    settings: LeaderSettings,
+    *,
+    log: Callable[[str], None] = print,
+    tick_s: float = 0.1,
+    clock: Callable[[], float] = time.monotonic,
+) -> LeaderResult:
+    """Lead the mission over `session` until it is complete (then return) or cancelled.
+
+    Subscriptions and the liveliness watch feed the core; `tick` runs every `tick_s`
+    and right after every solve; solves run in a worker thread.
+    """
+    core = LeaderCore(scenario, settings, clock())
+    keys = session.keys
+    wake = asyncio.Event()
+    last_dropped = 0
+
+    def on_state(received: Received) -> None:
+        if isinstance(received.message, UavState):
+            core.on_state(received.message, clock())
+
+    def on_visit(received: Received) -> None:
+        if isinstance(received.message, WaypointVisited):
+            core.on_visit(received.message, clock())
+            wake.set()
+
+    def on_obstacle(received: Received) -> None:
+        if isinstance(received.message, ObstacleDiscovered):
+            core.on_obstacle(received.message, clock())
+
+    def on_token(event: LivelinessEvent) -> None:
+        if event.uav_id is not None:
+            core.on_token(event.uav_id, event.alive, clock())
+            wake.set()
+
+    async def solve(request: AssignRequest) -> None:
+        routes, error = await asyncio.to_thread(
+            solve_request, scenario, request, dict(core.obstacles))
+        core.on_routes(request, routes, clock(), error)
+        wake.set()
+
+    token = session.announce_leader()
+    handles = [
+        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), on_state),
+        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), on_visit),
+        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), on_obstacle),
+        session.watch_liveliness(on_token, pattern=keys.alive_uavs()),
+    ]
+    log(f"swarm {session.swarm}, scenario {scenario.name}: {len(scenario.vehicles)} UAVs, "
+        f"{len(scenario.waypoints)} waypoints; leader id {settings.leader_id}; "
+        "waiting for the fleet")
+    try:
+        async with asyncio.TaskGroup() as tasks:
+            while True:
+                out = core.tick(clock(), time.time_ns())
+                for line in out.log:
+                    log(line)
+                for assignment in out.assignments:
+                    session.publish(assignment)
+                for obstacle in out.obstacles:
+                    session.publish(obstacle, key=keys.obstacle_map())
+                if out.request is not None:
+                    tasks.create_task(solve(out.request))
+                dropped = session.decoder.dropped
+                if dropped != last_dropped:
+                    log(f"dropped {dropped - last_dropped} malformed message(s) "
+                        f"({dropped} in all)")
+                    last_dropped = dropped
+                if out.done:
+                    break
+                wake.clear()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(wake.wait(), tick_s)
+    finally:
+        for handle in handles:
+            handle.close()
+        token.close()
+    return LeaderResult(core.summary(), session.decoder.dropped, core.complete)
+
+
+__all__ = ["LeaderResult", "run_leader"]

@@ -1,0 +1,510 @@
+"""The whole swarm on one machine: leader, agents and simulated vehicles as processes.
+
+    async with LocalSwarm(SwarmOptions(scenario=Path("examples/paper-2d.yaml"),
+                                       out_dir=Path("out/paper"), time_scale=5)) as swarm:
+        code = await swarm.wait_leader(timeout_s=120)
+        report = await swarm.finish()
+
+Processes (each `sys.executable -m agent.cli ...`, each in a process group of its own so
+that a Ctrl-C reaches this process only, and it stops them in order):
+
+- `skein sim SCENARIO`: one point-mass MAVLink vehicle per UAV, on consecutive free UDP
+  ports; each agent's MAVSDK listens on its port (`udpin://127.0.0.1:PORT`).
+- `skein agent --config OUT/config/<uav>.yaml` per UAV (config written here).
+- `skein leader SCENARIO` (its summary written to OUT/leader.json).
+
+Zenoh on loopback: this process is the hub (it outlives every child, so a leader can be
+killed and restarted, and it watches the mission for the display and the summary); the
+leader and the agents are peers that connect to it and then to each other.
+
+Children never outlive this process: they are stopped on exit, on error, on Ctrl-C or
+SIGTERM (SIGINT, then SIGTERM, then SIGKILL to each process group, with timeouts), and a
+small reaper process kills every group still registered with it if this process dies
+without doing so (even by SIGKILL: the reaper sees its pipe close).
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import math
+import os
+import random
+import signal
+import socket
+import sys
+import time
+from collections.abc import Callable, Mapping, Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from types import MappingProxyType
+from typing import IO, Any
+
+import yaml
+
+from agent.agent_config import MAX_TIME_SCALE
+from agent.swarm_monitor import SwarmMonitor
+from agent.swarm_report import (
+    SwarmReport,
+    build_report,
+    offline_mission_time,
+    parse_vehicle_stats,
+    plot_tracks,
+)
+from comms.config import free_local_port, loopback_settings
+from comms.keys import KeyKind
+from comms.session import Received, SwarmSession
+from planner.scenario import Scenario, load_scenario
+
+DEFAULT_SWARM = "local"
+STOP_TIMEOUT_S = 8.0
+"""How long each stop signal (SIGINT, then SIGTERM) is given before the next."""
+
+_REAPER = """
+import os, signal, sys, time
+groups = set()
+for line in sys.stdin:
+    word = line.split()
+    if len(word) == 2 and word[0] == "add":
+        groups.add(int(word[1]))
+    elif len(word) == 2 and word[0] == "del":
+        groups.discard(int(word[1]))
+    elif word == ["done"]:
+        sys.exit(0)
+for sig in (signal.SIGTERM, signal.SIGKILL):
+    for g in groups:
+        try:
+            os.killpg(g, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+    if groups and sig == signal.SIGTERM:
+        time.sleep(2.0)
+"""
+
+
+class SwarmError(RuntimeError):
+    """The local swarm could not start or run (a child died, a timeout passed)."""
+
+
+@dataclass(frozen=True)
+class SwarmOptions:
+    """How `skein swarm` runs. Times are wall seconds."""
+
+    scenario: Path
+    out_dir: Path
+    time_scale: float = 1.0
+    """The vehicles' physics and the agents' steps run this many times faster (> 0)."""
+    swarm: str = DEFAULT_SWARM
+    land: bool = False
+    """Land at the end instead of holding."""
+    fleet_timeout_s: float = 60.0
+    record: bool = True
+    """Every agent records its solves to OUT/<uav>.mcap."""
+    leader_args: tuple[str, ...] = ()
+    """Extra arguments for `skein leader` (e.g. ("--stale-after", "2"))."""
+    agent_settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
+    """Extra keys for every agent's config file (agent.agent_config)."""
+    python: str = sys.executable
+
+    def __post_init__(self) -> None:
+        if not (math.isfinite(self.time_scale) and 0 < self.time_scale <= MAX_TIME_SCALE):
+            raise SwarmError(f"time scale must be > 0 and <= {MAX_TIME_SCALE:g}, "
+                             f"got {self.time_scale}")
+        if not (math.isfinite(self.fleet_timeout_s) and self.fleet_timeout_s > 0):
+            raise SwarmError(f"fleet timeout must be > 0, got {self.fleet_timeout_s}")
+
+
+def _ephemeral_range() -> tuple[int, int]:
+    try:
+        low, high = Path("/proc/sys/net/ipv4/ip_local_port_range").read_text().split()
+        return int(low), int(high)
+    except (OSError, ValueError):
+        return 32768, 60999
+
+
+def free_udp_ports(count: int, host: str = "127.0.0.1", attempts: int = 200) -> int:
+    """The first of `count` consecutive UDP ports free on `host` right now, below the
+    system's ephemeral range: the vehicles' own sockets (ephemeral, bound while the agents
+    start) can then never take an agent's port."""
+    low, _ = _ephemeral_range()
+    top = low - count if low - count > 10_000 else 65535 - count
+    rng = random.Random()
+    for _ in range(attempts):
+        base = rng.randint(10_000, top)
+        sockets: list[socket.socket] = []
+        try:
+            for port in range(base, base + count):
+                s = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+                sockets.append(s)
+                s.bind((host, port))
+        except OSError:
+            continue
+        finally:
+            for s in sockets:
+                s.close()
+        return base
+    raise SwarmError(f"found no {count} consecutive free UDP ports on {host}")
+
+
+class Child:
+    """One child process in a process group of its own, its output in a log file."""
+
+    def __init__(self, name: str, argv: Sequence[str], log_path: Path) -> None:
+        self.name = name
+        self.argv = list(argv)
+        self.log_path = log_path
+        self.process: asyncio.subprocess.Process | None = None
+        self._log: IO[bytes] | None = None
+        self._stopped = False
+
+    async def start(self) -> None:
+        self._log = self.log_path.open("ab")
+        env = {**os.environ, "PYTHONUNBUFFERED": "1"}
+        self.process = await asyncio.create_subprocess_exec(
+            *self.argv, stdin=asyncio.subprocess.DEVNULL, stdout=self._log,
+            stderr=asyncio.subprocess.STDOUT, env=env, process_group=0)
+
+    @property
+    def pid(self) -> int | None:
+        return None if self.process is None else self.process.pid
+
+    @property
+    def running(self) -> bool:
+        return self.process is not None and self.process.returncode is None
+
+    @property
+    def returncode(self) -> int | None:
+        return None if self.process is None else self.process.returncode
+
+    def send_signal(self, sig: int) -> None:
+        """Send `sig` to the child's whole process group."""
+        if self.running and self.pid is not None:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.pid, sig)
+
+    async def wait(self, timeout_s: float | None = None) -> int | None:
+        if self.process is None:
+            return None
+        try:
+            return await asyncio.wait_for(self.process.wait(), timeout_s)
+        except TimeoutError:
+            return None
+
+    async def stop(self, first: int = signal.SIGINT, timeout_s: float = STOP_TIMEOUT_S) -> int:
+        """Stop the group: `first`, then SIGTERM, then SIGKILL, each given `timeout_s`.
+        Idempotent."""
+        if self._stopped or self.process is None:
+            self.close_log()
+            return int(self.returncode if self.returncode is not None else 0)
+        self._stopped = True
+        exited_before = not self.running
+        for sig in (first, signal.SIGTERM, signal.SIGKILL):
+            if not self.running:
+                break
+            self.send_signal(sig)
+            await self.wait(timeout_s)
+        if self.process is not None and self.process.returncode is None:
+            await self.process.wait()
+        # members of the group that outlived the child itself (only right after its
+        # exit: the group id of a child reaped long ago may belong to another by now)
+        if self.pid is not None and not exited_before:
+            with contextlib.suppress(ProcessLookupError, PermissionError):
+                os.killpg(self.pid, signal.SIGKILL)
+        self.close_log()
+        return int(self.returncode if self.returncode is not None else -signal.SIGKILL)
+
+    def close_log(self) -> None:
+        if self._log is not None:
+            self._log.close()
+            self._log = None
+
+    def log_text(self) -> str:
+        try:
+            return self.log_path.read_text(errors="replace")
+        except FileNotFoundError:
+            return ""
+
+
+class LocalSwarm:
+    """Leader, agents and simulated vehicles of one scenario, as child processes."""
+
+    def __init__(self, options: SwarmOptions, *, log: Callable[[str], None] = print) -> None:
+        self.options = options
+        self.scenario: Scenario = load_scenario(options.scenario)
+        self.scenario_path = options.scenario.resolve()
+        self.out = options.out_dir
+        self.log = log
+        self.uav_ids = tuple(v.id for v in self.scenario.vehicles)
+        self.monitor = SwarmMonitor(self.uav_ids, tuple(w.id for w in self.scenario.waypoints))
+        self.hub: SwarmSession | None = None
+        self.sim: Child | None = None
+        self.agents: dict[str, Child] = {}
+        self.leader: Child | None = None
+        """The latest leader started."""
+        self.leaders: list[Child] = []
+        self.started_at: float | None = None
+        self._reaper: asyncio.subprocess.Process | None = None
+        self._zenoh_file = self.out / "config" / "zenoh-peer.json5"
+        self._handles: list[Any] = []
+        self._registered: set[int] = set()
+        self.base_port = 0
+        self.hub_port = 0
+
+    # --- lifetime -------------------------------------------------------------------
+
+    async def __aenter__(self) -> LocalSwarm:
+        try:
+            await self.start()
+        except BaseException:
+            await self.close()
+            raise
+        return self
+
+    async def __aexit__(self, *exc_info: object) -> None:
+        await self.close()
+
+    async def start(self) -> None:
+        """Write the configs, open the hub, start the vehicles, the agents, the leader."""
+        loop = asyncio.get_running_loop()
+        for sub in ("config", "logs"):
+            (self.out / sub).mkdir(parents=True, exist_ok=True)
+        self.hub_port = free_local_port()
+        self.base_port = free_udp_ports(len(self.uav_ids))
+        self._zenoh_file.write_text(
+            json.dumps(loopback_settings(self.hub_port, hub=False), indent=1) + "\n")
+        self.hub = SwarmSession.open(loopback_settings(self.hub_port, hub=True),
+                                     self.options.swarm)
+        self._watch(self.hub, loop)
+        self._reaper = await asyncio.create_subprocess_exec(
+            self.options.python, "-c", _REAPER, stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+            process_group=0)
+        self.started_at = time.monotonic()
+        self.sim = await self._spawn("sim", [
+            "sim", str(self.scenario_path), "--base-port", str(self.base_port),
+            "--time-scale", f"{self.options.time_scale:g}"])
+        for i, uav_id in enumerate(self.uav_ids):
+            config = self._write_agent_config(uav_id, self.base_port + i)
+            self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
+        await self.start_leader()
+
+    def _watch(self, hub: SwarmSession, loop: asyncio.AbstractEventLoop) -> None:
+        keys = hub.keys
+        monitor = self.monitor
+
+        def on_message(received: Received) -> None:
+            monitor.on_message(received.message, time.monotonic())
+
+        def on_token(event: Any) -> None:
+            if event.uav_id is not None:
+                monitor.on_token(event.uav_id, event.alive)
+
+        for kind in (KeyKind.UAV_STATE, KeyKind.UAV_STATUS, KeyKind.UAV_VISIT):
+            self._handles.append(hub.subscribe(keys.all_uavs(kind), on_message, loop=loop))
+        self._handles.append(hub.subscribe(keys.all_assignments(), on_message, loop=loop))
+        self._handles.append(hub.watch_liveliness(on_token, pattern=keys.alive_uavs(),
+                                                  loop=loop))
+
+    def _write_agent_config(self, uav_id: str, port: int) -> Path:
+        config: dict[str, Any] = {
+            "uav_id": uav_id,
+            "scenario": str(self.scenario_path),
+            "mavlink_url": f"udpin://127.0.0.1:{port}",
+            "zenoh": str(self._zenoh_file.resolve()),
+            "swarm": self.options.swarm,
+            "time_scale": self.options.time_scale,
+            "takeoff": True,
+        }
+        if self.options.record:
+            config["recording"] = str((self.out / f"{uav_id}.mcap").resolve())
+        config.update(self.options.agent_settings)
+        path = self.out / "config" / f"{uav_id}.yaml"
+        path.write_text(yaml.safe_dump(config, sort_keys=False))
+        return path
+
+    async def _spawn(self, name: str, args: Sequence[str]) -> Child:
+        child = Child(name, [self.options.python, "-m", "agent.cli", *args],
+                      self.out / "logs" / f"{name}.log")
+        await child.start()
+        if self._reaper is not None and self._reaper.stdin is not None and child.pid:
+            self._registered.add(child.pid)
+            self._reaper.stdin.write(f"add {child.pid}\n".encode())
+            with contextlib.suppress(ConnectionError):
+                await self._reaper.stdin.drain()
+        return child
+
+    def _forget_exited(self) -> None:
+        reaper = self._reaper
+        for child in self._children():
+            if not child.running and child.pid is not None and child.pid in self._registered:
+                self._registered.discard(child.pid)
+                if reaper is not None and reaper.stdin is not None:
+                    with contextlib.suppress(ConnectionError, RuntimeError):
+                        reaper.stdin.write(f"del {child.pid}\n".encode())
+
+    async def start_leader(self) -> Child:
+        """Start a leader (again, after `kill_leader`: it rebuilds its view)."""
+        if self.leader is not None and self.leader.running:
+            raise SwarmError("a leader is already running")
+        n = len(self.leaders) + 1
+        name = "leader" if n == 1 else f"leader-{n}"
+        args = ["leader", str(self.scenario_path), "--zenoh", str(self._zenoh_file.resolve()),
+                "--swarm", self.options.swarm, "--fleet-timeout",
+                f"{self.options.fleet_timeout_s:g}",
+                "--summary", str((self.out / "leader.json").resolve()),
+                *self.options.leader_args]
+        if self.options.land:
+            args.append("--land")
+        self.leader = await self._spawn(name, args)
+        self.leaders.append(self.leader)
+        return self.leader
+
+    def kill_leader(self, sig: int = signal.SIGKILL) -> None:
+        if self.leader is not None:
+            self.leader.send_signal(sig)
+
+    def kill_agent(self, uav_id: str, sig: int = signal.SIGKILL) -> None:
+        self.agents[uav_id].send_signal(sig)
+
+    # --- waiting --------------------------------------------------------------------
+
+    def check_children(self) -> None:
+        """Raise SwarmError if the vehicles died (nothing can fly without them). Children
+        that exited are struck off the reaper's list."""
+        self._forget_exited()
+        if self.sim is not None and not self.sim.running:
+            raise SwarmError(f"the simulated vehicles exited (code {self.sim.returncode}); "
+                             f"see {self.sim.log_path}")
+
+    async def wait_for(self, condition: Callable[[SwarmMonitor], bool], timeout_s: float,
+                       what: str = "condition") -> None:
+        """Wait until `condition(monitor)` holds."""
+        deadline = time.monotonic() + timeout_s
+        while not condition(self.monitor):
+            self.check_children()
+            if time.monotonic() >= deadline:
+                raise SwarmError(f"timed out after {timeout_s:g} s waiting for {what}")
+            await asyncio.sleep(0.05)
+
+    async def wait_leader(self, timeout_s: float) -> int:
+        """Wait for the (current) leader to exit; its exit code (0: mission complete)."""
+        deadline = time.monotonic() + timeout_s
+        while True:
+            leader = self.leader
+            if leader is None:
+                raise SwarmError("no leader was started")
+            code = await leader.wait(0.1)
+            if code is not None:
+                return code
+            self.check_children()
+            if time.monotonic() >= deadline:
+                raise SwarmError(f"the mission did not complete within {timeout_s:g} s")
+
+    # --- the end --------------------------------------------------------------------
+
+    async def stop_children(self, settle_s: float = 0.0) -> None:
+        """Stop the leaders, then the agents (after `settle_s`; each publishes a last
+        status as it stops), then the vehicles; each by SIGINT, SIGTERM, SIGKILL."""
+        await asyncio.gather(*(c.stop(signal.SIGTERM) for c in self.leaders))
+        running = [c for c in self.agents.values() if c.running]
+        if running and settle_s > 0:
+            await asyncio.sleep(settle_s)
+        await asyncio.gather(*(c.stop() for c in self.agents.values()))
+        if self.sim is not None:
+            await self.sim.stop()
+        for child in self._children():
+            child.close_log()
+
+    def _children(self) -> list[Child]:
+        children = [*self.agents.values(), *self.leaders]
+        if self.sim is not None:
+            children.append(self.sim)
+        return children
+
+    async def close(self) -> None:
+        """Stop everything still running (idempotent), close the hub, dismiss the reaper."""
+        try:
+            await self.stop_children(settle_s=0.0)
+        finally:
+            for handle in self._handles:
+                handle.close()
+            self._handles = []
+            if self.hub is not None:
+                self.hub.close()
+                self.hub = None
+            reaper, self._reaper = self._reaper, None
+            if reaper is not None and reaper.stdin is not None:
+                with contextlib.suppress(ConnectionError):
+                    reaper.stdin.write(b"done\n")
+                    await reaper.stdin.drain()
+                    reaper.stdin.close()
+                with contextlib.suppress(TimeoutError):
+                    await asyncio.wait_for(reaper.wait(), 5.0)
+                if reaper.returncode is None:
+                    reaper.kill()
+                    await reaper.wait()
+
+    def leader_summary(self) -> dict[str, Any] | None:
+        path = self.out / "leader.json"
+        try:
+            data = json.loads(path.read_text())
+        except (FileNotFoundError, json.JSONDecodeError):
+            return None
+        return data if isinstance(data, dict) else None
+
+    async def finish(self, *, offline: bool = True, plot: bool = True,
+                     leader_exit: int | None = None) -> SwarmReport:
+        """Stop every child, then build the report (offline comparison, plot, JSON).
+        The offline plan is computed while the children stop."""
+        wall = None if self.started_at is None else time.monotonic() - self.started_at
+        routes = self.monitor.first_routes()
+        offline_task = None
+        if offline and routes is not None:
+            offline_task = asyncio.create_task(
+                asyncio.to_thread(offline_mission_time, self.scenario, routes))
+        try:
+            await self.stop_children()
+        except BaseException:
+            if offline_task is not None:
+                offline_task.cancel()
+                await asyncio.gather(offline_task, return_exceptions=True)
+            raise
+        vehicles = parse_vehicle_stats(self.sim.log_text()) if self.sim is not None else {}
+        notes: list[str] = []
+        plot_path = None
+        if plot and any(t.positions for t in self.monitor.uavs.values()):
+            plot_path = self.out / "trajectories.png"
+            try:
+                await asyncio.to_thread(plot_tracks, self.monitor, self.scenario, plot_path,
+                                        f"{self.scenario.name}: flown live "
+                                        f"(time scale {self.options.time_scale:g})")
+            except (ValueError, OSError) as exc:  # a drawing problem must not lose the summary
+                notes.append(f"plot failed: {type(exc).__name__}: {exc}")
+                plot_path = None
+        offline_time = None
+        if offline_task is not None:
+            offline_time = await offline_task
+            if offline_time is None:
+                notes.append("the offline plan of the first assignment did not complete")
+        for uav_id, child in self.agents.items():
+            if child.returncode not in (0, None, 130, -signal.SIGINT, 143, -signal.SIGTERM):
+                notes.append(f"agent {uav_id} exited with code {child.returncode} "
+                             f"(log: {child.log_path})")
+        report = build_report(
+            self.monitor, self.scenario, self.options.time_scale,
+            offline_mission_time_s=offline_time, leader_summary=self.leader_summary(),
+            vehicles=vehicles, wall_time_s=wall, leader_exit=leader_exit,
+            plot=None if plot_path is None else str(plot_path), notes=notes)
+        (self.out / "summary.json").write_text(json.dumps(report.to_json(), indent=1) + "\n")
+        return report
+
+
+__all__ = [
+    "DEFAULT_SWARM",
+    "Child",
+    "LocalSwarm",
+    "SwarmError",
+    "SwarmOptions",
+    "free_udp_ports",
+]

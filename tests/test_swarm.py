@@ -1,0 +1,271 @@
+"""The whole swarm with real processes: `skein sim`, one `skein agent` per UAV and
+`skein leader`, over zenoh on loopback and UDP MAVLink through MAVSDK (agent.swarm).
+
+Time scale 4: the vehicles and the agents run four times faster than real time.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import json
+import os
+import signal
+import subprocess
+import sys
+import time
+from collections.abc import Awaitable, Callable
+from pathlib import Path
+from typing import TypeVar
+
+import pytest
+import yaml
+
+from agent.swarm import LocalSwarm, SwarmOptions
+from agent.swarm_monitor import SwarmMonitor
+from comms.keys import KeyKind
+from tests.test_leader import SMALL
+
+pytestmark = pytest.mark.integration
+
+REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "examples" / "paper-2d.yaml"
+TIME_SCALE = 4.0
+T = TypeVar("T")
+
+
+def run(body: Callable[[], Awaitable[T]], timeout_s: float = 150.0) -> T:
+    async def bounded() -> T:
+        return await asyncio.wait_for(body(), timeout_s)
+
+    return asyncio.run(bounded())
+
+
+def small_scenario(tmp_path: Path) -> Path:
+    path = tmp_path / "small.yaml"
+    path.write_text(yaml.safe_dump({**SMALL, "planning": {"budget": 0.5}}))
+    return path
+
+
+def two_lines(tmp_path: Path) -> Path:
+    """Two UAVs, five waypoints 40 m apart in front of each: long enough (42 s) for a
+    leader to be killed, restarted, and still find waypoints left to assign."""
+    path = tmp_path / "lines.yaml"
+    path.write_text(yaml.safe_dump({
+        "name": "lines", "dimensions": 2,
+        "vehicles": [{"id": "a", "start": [0, 0], "v_max": 5.0, "a_max": 2.5},
+                     {"id": "b", "start": [0, 50], "v_max": 5.0, "a_max": 2.5}],
+        "waypoints": [{"id": f"{row}{i}", "position": [40 * i, y]}
+                      for row, y in (("a", 0), ("b", 50)) for i in range(1, 6)],
+    }))
+    return path
+
+
+def options(scenario: Path, out: Path, time_scale: float = TIME_SCALE) -> SwarmOptions:
+    return SwarmOptions(scenario=scenario, out_dir=out, time_scale=time_scale,
+                        swarm="sw", record=False, fleet_timeout_s=60.0)
+
+
+def assert_each_visited_once(monitor: SwarmMonitor) -> None:
+    assert monitor.complete, monitor.visits
+    assert monitor.repeated_visits == {}
+
+
+def first_visits(monitor: SwarmMonitor) -> int:
+    return len(monitor.visited)
+
+
+def test_paper_mission_with_the_command(tmp_path: Path) -> None:
+    """`skein swarm examples/paper-2d.yaml`: 4 UAVs, 8 waypoints, each visited once; the
+    summary compares with the offline plan, and the flown tracks are drawn."""
+    out = tmp_path / "paper"
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent.cli", "swarm", str(PAPER), "--time-scale",
+         f"{TIME_SCALE:g}", "--out", str(out), "--swarm", "paper"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=180,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True and summary["visited"] == 8
+    assert summary["repeated_visits"] == {}
+    assert sorted(summary["visits"]) == [f"wp{i}" for i in range(1, 9)]
+    assert summary["offline_mission_time_s"] > 0 and summary["mission_time_s"] > 0
+    assert summary["ratio_to_offline"] == pytest.approx(
+        summary["mission_time_s"] / summary["offline_mission_time_s"], rel=1e-3)
+    assert set(summary["max_setpoint_gap_s"]) == {"uav1", "uav2", "uav3", "uav4"}
+    assert set(summary["vehicles"]) == {"uav1", "uav2", "uav3", "uav4"}
+    assert summary["plot"] is not None and Path(summary["plot"]).stat().st_size > 10_000
+    assert "each exactly once" in proc.stdout and "against the offline plan" in proc.stdout
+    assert "visited 8/8" in proc.stdout  # the progress display
+    for name in ("sim", "leader", "uav1", "uav2", "uav3", "uav4"):
+        assert (out / "logs" / f"{name}.log").is_file()
+    for uav in ("uav1", "uav2", "uav3", "uav4"):
+        config = yaml.safe_load((out / "config" / f"{uav}.yaml").read_text())
+        assert config["uav_id"] == uav and config["time_scale"] == TIME_SCALE
+        assert config["mavlink_url"].startswith("udpin://127.0.0.1:")
+
+
+def test_an_agent_killed_mid_mission_has_its_waypoints_flown_by_others(tmp_path: Path) -> None:
+    async def body() -> None:
+        async with LocalSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
+                              log=lambda _: None) as swarm:
+            m = swarm.monitor
+            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
+            routes = m.first_routes()
+            assert routes is not None
+            victim = max(routes, key=lambda u: len(routes[u]))
+            assert len(routes[victim]) >= 2
+            await swarm.wait_for(lambda m: any(v[0].uav_id == victim
+                                               for v in m.visits.values()), 60,
+                                 f"a visit by {victim}")
+            swarm.kill_agent(victim, signal.SIGKILL)
+            code = await swarm.wait_leader(90)
+            await swarm.finish(offline=False, plot=False, leader_exit=code)
+            assert code == 0
+            assert_each_visited_once(m)
+            orphans = [w for w in routes[victim] if m.visits[w][0].uav_id != victim]
+            assert orphans, "the victim visited its whole route before it was killed"
+            assert all(m.visits[w][0].epoch >= 2 for w in orphans)
+            assert swarm.agents[victim].returncode == -signal.SIGKILL
+            leader_log = swarm.leader.log_text() if swarm.leader else ""
+            assert f"{victim} lost" in leader_log
+
+    run(body)
+
+
+def test_the_leader_killed_and_restarted_completes_the_mission(tmp_path: Path) -> None:
+    async def body() -> None:
+        async with LocalSwarm(options(two_lines(tmp_path), tmp_path / "out", 2.0),
+                              log=lambda _: None) as swarm:
+            await swarm.wait_for(lambda m: first_visits(m) >= 1, 60, "a first visit")
+            first = swarm.leader
+            assert first is not None
+            swarm.kill_leader(signal.SIGKILL)
+            assert await first.wait(10) == -signal.SIGKILL
+            epoch_before = swarm.monitor.epoch
+            second = await swarm.start_leader()
+            code = await swarm.wait_leader(90)
+            await swarm.finish(offline=False, plot=False, leader_exit=code)
+            assert code == 0, second.log_text()
+            assert_each_visited_once(swarm.monitor)
+            text = second.log_text()
+            assert "joined a mission in progress" in text and "epoch" in text
+            assert swarm.monitor.epoch > epoch_before
+            # the restarted leader assigned what was left, and those were flown
+            later = {e: r for e, r in swarm.monitor.routes_by_epoch.items() if e > epoch_before}
+            assert any(any(r.values()) for r in later.values()), swarm.monitor.routes_by_epoch
+            summary = swarm.leader_summary()
+            assert summary is not None and summary["duplicate_visits"] == []
+
+    run(body)
+
+
+GARBAGE = (b"", b"\x00\xff", b"{", b"[]", b'{"schema":"skein.UavState","version":1}',
+           b'{"schema":"skein.Assignment","version":99}', b"x" * 1_100_000)
+
+
+def test_malformed_payloads_on_every_key_are_dropped_and_counted(tmp_path: Path) -> None:
+    async def body() -> None:
+        async with LocalSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
+                              log=lambda _: None) as swarm:
+            hub = swarm.hub
+            assert hub is not None
+            keys = hub.keys
+            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
+            before = {u: (t.status.dropped_message_count if t.status else 0)
+                      for u, t in swarm.monitor.uavs.items()}
+            targets = [keys.obstacle_map()]
+            for u in swarm.uav_ids:
+                targets.append(keys.assignment(u))
+                targets += [keys.uav(kind, u) for kind in (
+                    KeyKind.UAV_STATE, KeyKind.UAV_PLAN, KeyKind.UAV_VISIT,
+                    KeyKind.UAV_STATUS, KeyKind.UAV_OBSTACLE)]
+            for key in targets:
+                for payload in GARBAGE:
+                    hub.put_raw(key, payload)
+            t_sent = time.monotonic()
+            await swarm.wait_for(
+                lambda m: all(t.status is not None and t.status.dropped_message_count
+                              > before[u] for u, t in m.uavs.items()), 30,
+                "every agent counting drops")
+            code = await swarm.wait_leader(90)
+            report = await swarm.finish(offline=False, plot=False, leader_exit=code)
+            assert code == 0
+            assert_each_visited_once(swarm.monitor)
+            # every agent subscribes to its assignment, the leader's map, every plan and
+            # every obstacle report: at least those payloads were refused by each
+            small = len(GARBAGE) - 1  # the oversized one may be shed by zenoh on the way
+            per_agent = small * (2 + 2 * len(swarm.uav_ids))
+            for u in swarm.uav_ids:
+                assert report.dropped_messages[u] - before[u] >= per_agent, report
+            # the leader listens to states, visits and obstacle reports of every UAV
+            assert report.dropped_messages["leader"] >= small * 3 * len(swarm.uav_ids)
+            assert hub.decoder.dropped >= small * 4 * len(swarm.uav_ids)
+            assert time.monotonic() - t_sent < 120
+
+    run(body)
+
+
+def processes_mentioning(text: str) -> list[int]:
+    """Live processes (not zombies) whose command line contains `text`."""
+    pids = []
+    for entry in Path("/proc").iterdir():
+        if not entry.name.isdigit() or int(entry.name) == os.getpid():
+            continue
+        try:
+            cmdline = (entry / "cmdline").read_bytes()
+        except OSError:
+            continue
+        if text.encode() in cmdline:
+            pids.append(int(entry.name))
+    return pids
+
+
+def start_command_until_assigned(tmp_path: Path) -> subprocess.Popen[str]:
+    """`skein swarm` on the small scenario, returned once the leader has assigned."""
+    scenario = small_scenario(tmp_path)
+    proc = subprocess.Popen(
+        [sys.executable, "-m", "agent.cli", "swarm", str(scenario), "--out",
+         str(tmp_path / "out"), "--time-scale", "2", "--swarm", "stop", "--no-record"],
+        stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.stdout is not None
+    deadline = time.monotonic() + 60
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if "leader: epoch 1" in line:
+            break
+        assert time.monotonic() < deadline, "".join(seen)
+    else:
+        raise AssertionError("".join(seen))
+    # the command, the reaper's children: sim, leader, 3 agents
+    assert len(processes_mentioning(str(tmp_path))) >= 6
+    return proc
+
+
+def wait_until_gone(text: str, timeout_s: float) -> list[int]:
+    deadline = time.monotonic() + timeout_s
+    while (left := processes_mentioning(text)) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    return left
+
+
+def test_ctrl_c_stops_every_child(tmp_path: Path) -> None:
+    with start_command_until_assigned(tmp_path) as proc:
+        try:
+            proc.send_signal(signal.SIGINT)
+            out, _ = proc.communicate(timeout=60)
+            assert proc.returncode == 130, out
+        finally:
+            if proc.poll() is None:
+                os.killpg(proc.pid, signal.SIGKILL)
+                proc.communicate()
+    assert wait_until_gone(str(tmp_path), 2.0) == []
+
+
+def test_children_do_not_outlive_a_killed_command(tmp_path: Path) -> None:
+    with start_command_until_assigned(tmp_path) as proc:
+        children = [p for p in processes_mentioning(str(tmp_path)) if p != proc.pid]
+        proc.kill()  # no chance to clean up: the reaper does it
+        proc.communicate()
+    assert children and wait_until_gone(str(tmp_path), 15.0) == []
