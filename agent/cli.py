@@ -45,30 +45,11 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
-def quiet_highs_banner() -> None:
-    """HiGHS prints a copyright banner on stdout when the process creates its first solver.
-
-    Create that first solver here with stdout pointed at /dev/null, so that the
-    command's own output (tables, JSON on stdout) stays clean.
-    """
-    import os
-
-    sys.stdout.flush()
-    saved = os.dup(1)
-    try:
-        with open(os.devnull, "w") as null:
-            os.dup2(null.fileno(), 1)
-            import highspy
-
-            highspy.Highs()
-    finally:
-        os.dup2(saved, 1)
-        os.close(saved)
-
-
 def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)
+    from replay.highs_banner import quiet_highs_banner
+
     quiet_highs_banner()
     try:
         code: int = args._run(args)

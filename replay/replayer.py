@@ -28,6 +28,7 @@ import numpy as np
 
 from planner.geometry import segment_is_free
 from planner.horizon import PlanStatus, StepInput, StepResult, plan_step
+from replay.highs_banner import quiet_highs_banner
 from replay.reader import Recording
 from replay.solve_log import TOPIC_COSTMAP, TOPIC_OBSTACLES, TOPIC_SOLVE, expand_input
 
@@ -221,7 +222,8 @@ def replay_file(path: str | Path, *, jobs: int = 1,
         verdicts: Iterator[Verdict] = (_check_timed(s) for s in solves)
         pool = None
     else:
-        pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"))
+        pool = ProcessPoolExecutor(jobs, mp_context=multiprocessing.get_context("fork"),
+                                   initializer=quiet_highs_banner)
         verdicts = pool.map(_check_timed, solves, chunksize=4)
     try:
         for i, v in enumerate(verdicts):

@@ -102,6 +102,11 @@ def test_paper_mission_with_the_command(tmp_path: Path) -> None:
         config = yaml.safe_load((out / "config" / f"{uav}.yaml").read_text())
         assert config["uav_id"] == uav and config["time_scale"] == TIME_SCALE
         assert config["mavlink_url"].startswith("udpin://127.0.0.1:")
+    # The agents' recordings of this very run replay: every solve checked against its inputs.
+    rep = subprocess.run([sys.executable, "-m", "agent.cli", "replay", str(out / "uav1.mcap"),
+                          "--quiet", "--jobs", "2"], capture_output=True, text=True, timeout=300)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    assert "solves:" in rep.stdout and "DIVERGED" not in rep.stdout
 
 
 def test_an_agent_killed_mid_mission_has_its_waypoints_flown_by_others(tmp_path: Path) -> None:
