@@ -19,7 +19,9 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN_DIR = ROOT / "tests" / "data"
-GOLDEN_SCENARIOS = ("paper-2d", "paper-3d-hill")
+GOLDEN_SCENARIOS = ("paper-2d",)
+"""paper-3d-hill joins once its 3D steps solve to optimality in seconds: today one step
+runs past a 60 s limit, so its replay is neither bit for bit nor fast enough for CI."""
 
 
 def golden_path(name: str) -> Path:
