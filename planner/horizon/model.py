@@ -48,11 +48,12 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.geometry import EPS
-from planner.horizon.limits import directions, polygon_rows
+from planner.horizon.limits import directions, inscribed_factor, polygon_rows
 from planner.horizon.prune import (
     boxes_overlap,
     expand_faces,
     inside_depth,
+    nearest_candidates,
     prune_candidates,
     silhouette_planes,
 )
@@ -66,6 +67,12 @@ IntArray = NDArray[np.int64]
 KIND_TRAJ = 0
 KIND_LOS = 1
 KIND_UAV = 2
+
+CANDIDATES_3D = 8
+"""In 3D, cost-point candidates kept (the least lower bounds, see
+:func:`planner.horizon.prune.nearest_candidates`), plus the previous step's point.
+Each candidate widens the box of the terminal line of sight, and over terrain a
+map's points span every terrain box: all of them made the MILP too big to solve."""
 
 
 @dataclass
@@ -246,7 +253,9 @@ def build_step_model(inp: StepInput) -> StepModel:
         pre_los = np.zeros(0, dtype=np.int64)
     lam_map_l, lam_pt_l, lam_x_l, lam_c_l = [], [], [], []
     for mi, cm in enumerate(maps):
-        if prune:
+        if prune and d == 3:
+            kept = _candidates_3d(inp, mi, reach, obs, pre_los)
+        elif prune:
             kept = prune_candidates(cm.points, cm.costs, reach.p_lo[n], reach.p_hi[n], obs,
                                     pre_los)
         else:
@@ -370,6 +379,31 @@ def build_step_model(inp: StepInput) -> StepModel:
         np.concatenate(sigma_cols) if sigma_cols else np.zeros(0, dtype=np.int64),
         size, unpruned_size(inp), n_test, lim.a_max,
     )
+
+
+def _candidates_3d(inp: StepInput, mi: int, reach: ReachBoxes, obs: ObstacleSet,
+                   pre_los: IntArray) -> IntArray:
+    """Cost points of map ``mi`` kept in 3D: the sound rules of
+    :func:`planner.horizon.prune.prune_candidates` on the ``4 k`` least lower bounds,
+    then the ``k`` least of what remains (of the whole map if nothing remains), and
+    the previous step's point, so the shifted warm start stays a solution."""
+    cm = inp.goals[mi].cost_map
+    n = inp.options.horizon
+    r_lo, r_hi = reach.p_lo[n], reach.p_hi[n]
+    factor = inscribed_factor(3, inp.options.speed_sides)
+    k = CANDIDATES_3D
+    pool = nearest_candidates(cm.points, cm.costs, np.flatnonzero(np.isfinite(cm.costs)),
+                              r_lo, r_hi, factor, 4 * k)
+    sub = pool[prune_candidates(cm.points[pool], cm.costs[pool], r_lo, r_hi, obs, pre_los)]
+    if sub.size == 0:  # all of them hidden: look at the whole map
+        sub = prune_candidates(cm.points, cm.costs, r_lo, r_hi, obs, pre_los)
+    kept = nearest_candidates(cm.points, cm.costs, sub, r_lo, r_hi, factor, k)
+    w = inp.warm
+    if (w is not None and w.cost_point >= 0 and cm.digest and w.cost_digest == cm.digest
+            and w.cost_point < cm.costs.size and np.isfinite(cm.costs[w.cost_point])
+            and w.cost_point not in kept):
+        kept = np.sort(np.append(kept, w.cost_point))
+    return kept
 
 
 def add_motion(

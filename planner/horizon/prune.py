@@ -184,6 +184,27 @@ def prune_candidates(
     return _dominance(points, costs, keep[alive], visible[alive])
 
 
+def nearest_candidates(
+    points: FloatArray, costs: FloatArray, kept: IntArray, r_lo: FloatArray, r_hi: FloatArray,
+    factor: float, k: int,
+) -> IntArray:
+    """The ``k`` of ``kept`` with the least lower bound ``factor |x - R_N| + c`` on
+    ``l_line + c_opt`` (``|x - R_N|`` the distance from ``x`` to the box ``R_N``,
+    ``factor`` the inscribed factor of ``l_line``'s polygonal norm); ties by the
+    distance from the centre of ``R_N`` plus ``c``, then by index. Unlike the rules
+    above it may drop the optimum, but it only removes choices: every plan of the
+    smaller MILP is a plan of the full one (as safe, possibly slower).
+    """
+    if kept.size <= k:
+        return kept
+    x = points[kept]
+    gap = np.maximum(np.maximum(r_lo - x, x - r_hi), 0.0)
+    lb = factor * np.linalg.norm(gap, axis=1) + costs[kept]
+    mid = np.linalg.norm(x - 0.5 * (r_lo + r_hi), axis=1) + costs[kept]
+    order = np.lexsort((kept, mid, lb))
+    return np.sort(kept[order[:k]])
+
+
 def _dominance(points: FloatArray, costs: FloatArray, idx: IntArray, visible: BoolArray
                ) -> IntArray:
     if idx.size <= 1 or not visible.any():
