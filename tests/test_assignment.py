@@ -330,3 +330,15 @@ def test_planner_assignment_reads_no_clock() -> None:
         text = path.read_text()
         for banned in ("import time", "from time", "datetime", "perf_counter", "monotonic"):
             assert banned not in text, f"{path.name} uses {banned}"
+
+
+def test_problem_keeps_its_own_read_only_copy() -> None:
+    s2w = np.array([[1.0, 2.0]])
+    pr = AssignmentProblem(
+        start_to_waypoint=s2w, waypoint_to_waypoint=np.array([[0.0, 1.0], [1.0, 0.0]]), speeds=[1.0]
+    )
+    s2w[0, 0] = 99.0
+    assert pr.start_to_waypoint[0, 0] == 1.0
+    with pytest.raises(ValueError, match="read-only"):
+        pr.start_to_waypoint[0, 0] = 5.0
+    np.testing.assert_array_equal(pr.home_distance, [[1.0], [2.0]])

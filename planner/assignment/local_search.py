@@ -9,8 +9,9 @@ makes every move a matter of edges:
 - between two routes: or-opt moves of segments, 1-1 swaps, and both kinds of
   2-opt* (tail exchange, and head exchange with reversal);
 - perturbation: ruin and recreate (remove waypoints near a random one, put them
-  back one by one where the objective grows least), accepted by a simulated-
-  annealing rule with a deterministic generator.
+  back one by one where the objective, plus a little noise, grows least),
+  accepted by a simulated-annealing rule; restarts from several constructions.
+  The random generator is seeded: a seed gives one result.
 
 Every move is evaluated on the objective t_max + α/N_V Σ t_p (plus a tiny weight
 on Σ t_p that breaks ties, and a penalty on flight time beyond endurance), with
@@ -47,8 +48,9 @@ class SearchSettings:
     #: ... and at most this fraction of the waypoints (but never fewer than ruin_min).
     ruin_fraction: float = 0.7
     #: Random extra cost, as a fraction of the current score, added per route when
-    #: a waypoint is re-inserted: diversifies the recreate step.
-    insertion_noise: float = 0.0
+    #: a waypoint is re-inserted: diversifies the recreate step (without it the
+    #: search stayed in a local optimum 8 % above the optimum on a 12 x 3 case).
+    insertion_noise: float = 0.05
     #: Simulated-annealing temperature at the start and the end, relative to the
     #: objective of the first local optimum.
     temperature_start: float = 0.01

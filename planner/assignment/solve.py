@@ -21,16 +21,21 @@ from planner.assignment.problem import (
 from planner.assignment.set_partition import feasible_partition, solve_set_partition
 
 #: "auto" enumerates up to this many waypoints (measured: bench/assignment.py).
-AUTO_ENUMERATION_MAX = 14
+AUTO_ENUMERATION_MAX = 16
 METHODS = ("auto", "enumeration", "ils")
 #: Gaps below this are reported as optimal.
 _GAP_TOL = 1e-9
 
 
 def default_search_settings(n_wp: int, n_uav: int) -> SearchSettings:
-    """Iteration budget of the scalable method by problem size (counts, not seconds)."""
+    """Iteration budget of the scalable method by problem size (counts, not seconds).
+
+    An iteration costs more with more UAVs (more route pairs to search); the
+    budget shrinks accordingly. Measured (bench/assignment.py): about 5 s of one
+    core for 30 waypoints x 5 UAVs, 12 s for eil76 (75 waypoints x 2).
+    """
     base = min(3000, max(200, 40 * n_wp))
-    iterations = int(base * 2 / max(2, n_uav))
+    iterations = int(base * (2 / max(2, n_uav)) ** 1.3)
     return SearchSettings(iterations=iterations, restarts=_restarts(iterations))
 
 
