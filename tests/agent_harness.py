@@ -6,6 +6,7 @@ from __future__ import annotations
 
 import asyncio
 import contextlib
+import json
 import math
 import selectors
 import socket
@@ -53,6 +54,19 @@ def free_udp_port() -> int:
     with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
         s.bind(("127.0.0.1", 0))
         return int(s.getsockname()[1])
+
+
+def write_agent_config(directory: Path, scenario_path: Path, mavlink_port: int, hub_port: int,
+                       **settings: Any) -> Path:
+    """An `skein agent --config` JSON file for uav1 of the test scenario, on the loopback hub."""
+    config = directory / "agent.json"
+    config.write_text(json.dumps({
+        "uav_id": "uav1", "scenario": scenario_path.name,
+        "mavlink_url": f"udpin://127.0.0.1:{mavlink_port}",
+        "zenoh": loopback_settings(hub_port, hub=False), "swarm": SWARM, "takeoff": True,
+        **settings,
+    }))
+    return config
 
 
 def write_scenario(directory: Path) -> Path:

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import signal
 import socket
@@ -23,7 +22,15 @@ from planner.scenario import load_scenario
 from replay.reader import read_messages
 from replay.sim_main import start_vehicles
 from replay.vehicle_model import Mode
-from tests.agent_harness import ALTITUDE_2D_M, SWARM, eventually, free_udp_port, run, write_scenario
+from tests.agent_harness import (
+    ALTITUDE_2D_M,
+    SWARM,
+    eventually,
+    free_udp_port,
+    run,
+    write_agent_config,
+    write_scenario,
+)
 
 pytestmark = pytest.mark.integration
 
@@ -75,13 +82,8 @@ def test_agent_process_notifies_systemd_flies_and_stops_on_sigterm(tmp_path) -> 
     port = free_udp_port()
     spec = vehicle_specs(scenario, port, ALTITUDE_2D_M)[0]
     hub = free_local_port()
-    config = tmp_path / "agent.json"
-    config.write_text(json.dumps({
-        "uav_id": "uav1", "scenario": scenario_path.name,
-        "mavlink_url": f"udpin://127.0.0.1:{port}",
-        "zenoh": loopback_settings(hub, hub=False), "swarm": SWARM,
-        "recording": "rec/uav1.mcap", "time_scale": TIME_SCALE, "takeoff": True,
-    }))
+    config = write_agent_config(tmp_path, scenario_path, port, hub,
+                                recording="rec/uav1.mcap", time_scale=TIME_SCALE)
     listener = NotifyListener(tmp_path / "notify.sock")
     env = {**os.environ, "NOTIFY_SOCKET": str(listener.path), "WATCHDOG_USEC": "600000"}
     env.pop("WATCHDOG_PID", None)

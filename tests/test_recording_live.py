@@ -11,7 +11,6 @@ feasible-and-improved (live solves run under a wall-clock budget) or fallback-ch
 from __future__ import annotations
 
 import asyncio
-import json
 import os
 import signal
 import subprocess
@@ -47,6 +46,7 @@ from tests.agent_harness import (
     flight,
     free_udp_port,
     run,
+    write_agent_config,
     write_scenario,
 )
 
@@ -84,14 +84,9 @@ def _fly_and_kill(directory: Path) -> KilledFlight:
     port = free_udp_port()
     spec = vehicle_specs(scenario, port, ALTITUDE_2D_M)[0]
     hub = free_local_port()
-    config = directory / "agent.json"
-    config.write_text(json.dumps({
-        "uav_id": "uav1", "scenario": scenario_path.name,
-        "mavlink_url": f"udpin://127.0.0.1:{port}",
-        "zenoh": loopback_settings(hub, hub=False), "swarm": SWARM,
-        "recording": "rec/{uav_id}.mcap", "time_scale": TIME_SCALE, "takeoff": True,
-        "budget_s": BUDGET_S,
-    }))
+    config = write_agent_config(directory, scenario_path, port, hub,
+                                recording="rec/{uav_id}.mcap", time_scale=TIME_SCALE,
+                                budget_s=BUDGET_S)
     log_path = directory / "agent.log"
     plans: list[PlannedHorizon] = []
     statuses: list[AgentStatus] = []
