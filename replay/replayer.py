@@ -95,7 +95,7 @@ def recorded_solves(path: str | Path) -> Iterator[RecordedSolve]:
         if m.topic == TOPIC_OBSTACLES:
             obstacles[p["digest"]] = p
         elif m.topic == TOPIC_COSTMAP:
-            cost_maps[p["digest"]] = p
+            cost_maps[p.get("key", p["digest"])] = p
         else:
             inp = expand_input(p["input"], obstacles[p["obstacles_digest"]], cost_maps)
             yield RecordedSolve(p["uav_id"], int(p["step"]), float(p["t_s"]), m.log_time_ns,

@@ -92,7 +92,9 @@ SCHEMAS: dict[str, dict[str, Any]] = {
     "skein.CostMap": _object_schema(
         "skein.CostMap", "A goal's cost map (§4.5.1): points and their distance to the goal.",
         ["digest", "goal", "points", "costs"],
-        {"digest": {"type": "string"}, "goal": _ARRAY, "points": _ARRAY, "costs": _ARRAY}),
+        {"digest": {"type": "string"}, "key": {"type": "string", "description": "the name "
+         "solves use for this map: its digest, or a content hash when it has none"},
+         "goal": _ARRAY, "points": _ARRAY, "costs": _ARRAY}),
     "skein.VehicleState": _object_schema(
         "skein.VehicleState", "A measured vehicle state, ENU.",
         ["uav_id", "position_enu_m", "velocity_enu_m_s"],
@@ -112,10 +114,16 @@ SCHEMAS: dict[str, dict[str, Any]] = {
 }
 
 
-def obstacles_digest(obstacles: ObstacleSet) -> str:
-    """Content digest of an obstacle set, as recorded."""
-    text = json.dumps(obstacles.to_dict(), sort_keys=True, separators=(",", ":"))
-    return hashlib.sha256(text.encode()).hexdigest()
+def cost_map_key(cm: CostMapData) -> str:
+    """The name a cost map is recorded under: its digest, or a content hash if it has none.
+
+    A map built without a digest (``CostMapData.goal_only``) must not share a name
+    with another such map, or a replay would solve with the wrong one.
+    """
+    if cm.digest:
+        return cm.digest
+    text = json.dumps(cm.to_dict(), sort_keys=True, separators=(",", ":"))
+    return "content:" + hashlib.sha256(text.encode()).hexdigest()
 
 
 def compact_input(inp: StepInput, obstacles_id: str) -> dict[str, Any]:
@@ -124,7 +132,7 @@ def compact_input(inp: StepInput, obstacles_id: str) -> dict[str, Any]:
     del d["obstacles"]
     d["obstacles_digest"] = obstacles_id
     for g, goal in zip(d["goals"], inp.goals, strict=True):
-        g["cost_map"] = {"digest": goal.cost_map.digest}
+        g["cost_map"] = {"digest": goal.cost_map.digest, "key": cost_map_key(goal.cost_map)}
     return d
 
 
@@ -134,7 +142,8 @@ def expand_input(d: Mapping[str, Any], obstacles: Mapping[str, Any],
     full = dict(d)
     full["obstacles"] = {"polytopes": obstacles["polytopes"]}
     full.pop("obstacles_digest", None)
-    full["goals"] = [{**g, "cost_map": cost_maps[g["cost_map"]["digest"]]} for g in d["goals"]]
+    full["goals"] = [{**g, "cost_map": cost_maps[g["cost_map"].get("key", g["cost_map"]["digest"])]}
+                     for g in d["goals"]]
     return StepInput.from_dict(full)
 
 
@@ -145,7 +154,7 @@ class SolveRecorder:
         self._rec = recorder
         self._source = source
         self._scenario = scenario
-        self._obstacle_digests: dict[int, str] = {}
+        self._obstacle_digests: set[str] = set()
         self._cost_maps: set[str] = set()
         self._scene_version = -1
         self._received_topics: set[str] = set()
@@ -205,25 +214,24 @@ class SolveRecorder:
         self.setpoint(event.uav_id, log_ns, res.setpoint.velocity, res.status.value)
 
     def _obstacles(self, obstacles: ObstacleSet, version: int, t_ns: int) -> str:
-        key = id(obstacles)
-        digest = self._obstacle_digests.get(key)
-        if digest is None:
-            digest = obstacles_digest(obstacles)
-            if digest not in self._obstacle_digests.values():
-                self._rec.write(TOPIC_OBSTACLES, t_ns, {
-                    "digest": digest, "obstacle_map_version": version,
-                    **obstacles.to_dict()})
-            self._obstacle_digests[key] = digest
+        # The set's own digest is computed once and cached on the set itself, so it is
+        # never confused with another set (an id() cache would be, once ids are reused).
+        digest = obstacles.digest
+        if digest not in self._obstacle_digests:
+            self._rec.write(TOPIC_OBSTACLES, t_ns, {
+                "digest": digest, "obstacle_map_version": version, **obstacles.to_dict()})
+            self._obstacle_digests.add(digest)
         if version != self._scene_version:
             self._scene(obstacles, t_ns)
             self._scene_version = version
         return digest
 
     def _cost_map(self, cm: CostMapData, t_ns: int) -> None:
-        if cm.digest in self._cost_maps:
+        key = cost_map_key(cm)
+        if key in self._cost_maps:
             return
-        self._rec.write(TOPIC_COSTMAP, t_ns, cm.to_dict())
-        self._cost_maps.add(cm.digest)
+        self._rec.write(TOPIC_COSTMAP, t_ns, {**cm.to_dict(), "key": key})
+        self._cost_maps.add(key)
 
     # ------------------------------------------------------------------ the rest
 
