@@ -1,6 +1,6 @@
 # The paper's Figure 9: one UAV, a hill between its start and its goal.
-# With a high altitude weight it flies around the hill, with a low one over it
-# (run `skein plan` with --altitude-weight to compare).
+# With this high altitude weight it flies around the hill, low (hidden from radar);
+# with a low one it flies over it (compare with `skein plan --altitude-weight 0`).
 name: paper-3d-hill
 dimensions: 3
 safety_margin: 1.0
@@ -13,9 +13,10 @@ planning:
   accel_sides: 8
   line_of_sight_tests: 4
   waypoint_tolerance: 1.5
+  line_of_sight_terrain: false  # terrain stays out of the trajectory, not of the aim line
 
 weights:
-  altitude: 0.05          # α of eq. 21 [s per metre of altitude per step]
+  altitude: 1.0           # α of eq. 21 [s per metre of altitude per step]
 
 vehicles:
   - {id: uav1, start: [10, 70, 5], v_max: 6.0, a_max: 3.0, climb_max: 3.0, descent_max: 3.0}

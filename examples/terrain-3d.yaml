@@ -13,6 +13,8 @@ planning:
   accel_sides: 8
   line_of_sight_tests: 4
   waypoint_tolerance: 3.0
+  line_of_sight_terrain: false  # terrain stays out of the trajectory, not of the aim line
+  search_tube: 40.0             # m: each plan stays within 40 m (at step N) of the last one
 
 assignment:
   method: auto

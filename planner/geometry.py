@@ -11,7 +11,7 @@ interior is.
 from __future__ import annotations
 
 from collections.abc import Iterable, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
@@ -53,6 +53,8 @@ class Polytope:
     is_box: bool = False
     margin: float = 0.0
     _edges: tuple[tuple[int, int], ...] | None = field(default=None, repr=False)
+    ground: bool = False
+    """A terrain box: it stands on the ground, so a vehicle can always pass over it."""
 
     @property
     def dim(self) -> int:
@@ -67,17 +69,19 @@ class Polytope:
         if r == 0.0:
             return self
         if self.is_box:
-            return box(self.lo - r, self.hi + r, id=self.id, known=self.known,
-                       margin=self.margin + r)
-        return _from_normalised(
-            self.A, self.b + r, id=self.id, known=self.known, is_box=False,
-            margin=self.margin + r,
-        )
+            grown = box(self.lo - r, self.hi + r, id=self.id, known=self.known,
+                        margin=self.margin + r)
+        else:
+            grown = _from_normalised(
+                self.A, self.b + r, id=self.id, known=self.known, is_box=False,
+                margin=self.margin + r,
+            )
+        return replace(grown, ground=True) if self.ground else grown
 
     def with_visibility(self, known: bool) -> Polytope:
         """The same obstacle, marked as known or unknown to the planner at the start."""
         return Polytope(self.A, self.b, self.vertices, self.lo, self.hi, self.id, known,
-                        self.is_box, self.margin, self._edges)
+                        self.is_box, self.margin, self._edges, self.ground)
 
     def signed_distance_bound(self, p: ArrayLike) -> float:
         """``max_f (A_f p - b_f)``: negative inside, positive outside.

@@ -104,6 +104,12 @@ class PlanningSettings:
     """z_ref of the altitude penalty [m]; the terrain floor (or 0) when unset."""
     max_steps: int = 2000
     """Safety cap on steps per UAV in an offline mission, >= 1."""
+    line_of_sight_terrain: bool = True
+    """Check the terminal line of sight against terrain boxes too (see
+    ``StepOptions.line_of_sight_terrain``)."""
+    search_tube: float | None = None
+    """Half-width [m] at step N of the box around the previous plan that each new plan
+    stays in (see ``StepOptions.search_tube``), > 0; None: the whole reachable box."""
 
 
 @dataclass(frozen=True)
@@ -278,9 +284,15 @@ def _planning(f: Fields, dim: int) -> PlanningSettings:
     if z_ref is not None and dim != 3:
         raise ScenarioError(f.at("altitude_reference"), "only allowed when dimensions is 3")
     max_steps = int_at_least(f.get("max_steps", as_int, d.max_steps), 1, f.at("max_steps"))
+    los_terrain = f.get("line_of_sight_terrain", as_bool, d.line_of_sight_terrain)
+    if not los_terrain and dim != 3:
+        raise ScenarioError(f.at("line_of_sight_terrain"), "only allowed when dimensions is 3")
+    tube = f.get("search_tube", as_float, None)
+    if tube is not None:
+        tube = positive(tube, f.at("search_tube"))
     f.done()
     return PlanningSettings(dt, horizon, n_e, budget, speed_sides, accel_sides, n_test, tol,
-                            rho, z_ref, max_steps)
+                            rho, z_ref, max_steps, los_terrain, tube)
 
 
 _METHODS = ("auto", "enumeration", "scalable")

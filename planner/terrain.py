@@ -19,7 +19,7 @@ from __future__ import annotations
 
 import math
 import os
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from typing import Literal
 
 import numpy as np
@@ -356,7 +356,7 @@ def build_terrain(
         z_lo = base_z if lev_lo == 0 else float(tops_of_level[lev_lo])
         lo = (x0 + ix0 * c, y0 + iy0 * c, z_lo)
         hi = (x0 + ix1 * c, y0 + iy1 * c, float(tops_of_level[lev_hi]))
-        boxes.append(box(lo, hi, id=f"{id_prefix}-{k}"))
+        boxes.append(replace(box(lo, hi, id=f"{id_prefix}-{k}"), ground=True))
     return TerrainModel(dem, clearance, height_step, method, floor_z, base_z, cell_tops,
                         tuple(boxes))
 

@@ -19,9 +19,7 @@ from pathlib import Path
 
 ROOT = Path(__file__).resolve().parent.parent
 GOLDEN_DIR = ROOT / "tests" / "data"
-GOLDEN_SCENARIOS = ("paper-2d",)
-"""paper-3d-hill joins once its 3D steps solve to optimality in seconds: today one step
-runs past a 60 s limit, so its replay is neither bit for bit nor fast enough for CI."""
+GOLDEN_SCENARIOS = ("paper-2d", "paper-3d-hill")
 
 
 def golden_path(name: str) -> Path:

@@ -92,15 +92,16 @@ def test_resample_plan_aligns_another_uavs_horizon() -> None:
 def test_figure_9_altitude_weight_decides_over_or_around_the_hill() -> None:
     """Paper Fig. 9: a high altitude weight flies around the hill, a low one over it.
 
-    Solves get a 1 s wall-clock budget (3D steps do not all solve to optimality in
-    seconds yet); the assertions are about the shape of the flight, which does not
-    hinge on whether a step ended optimal or at its best incumbent.
+    Without a wall-clock budget, so the flights are deterministic; every step solves to
+    optimality (the terrain is kept out of the trajectory, not of the aim line).
     """
     s = load_scenario(EXAMPLES / "paper-3d-hill.yaml")
     assert s.terrain is not None
     hill_top = float(s.terrain.dem.heights.max()) + s.terrain.clearance
-    low = fly_mission(s, {"uav1": ["goal"]}, budget=1.0, altitude_weight=0.0)
-    high = fly_mission(s, {"uav1": ["goal"]}, budget=1.0, altitude_weight=1.0)
+    low = fly_mission(s, {"uav1": ["goal"]}, altitude_weight=0.0)
+    high = fly_mission(s, {"uav1": ["goal"]}, altitude_weight=1.0)
+    for r in (low, high):
+        assert r.statuses()["optimal"] == len(r.flights["uav1"].steps)
     f_low, f_high = low.flights["uav1"], high.flights["uav1"]
     assert low.completed and high.completed
     assert flight_violations(s, f_low) == [] and flight_violations(s, f_high) == []

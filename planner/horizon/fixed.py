@@ -223,7 +223,7 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
         lo0, hi0 = reach.p_lo[:n], reach.p_hi[:n]
         lo1, hi1 = reach.p_lo[1:], reach.p_hi[1:]
         batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, np.full(n, KIND_TRAJ),
-                               np.arange(n), o.prune)
+                               np.arange(n), o.prune, np.ones(len(obs), dtype=bool))
         if bool(np.any(batch["rec"])):
             return failed("infeasible")
         _, reason = separation(B, [batch], lo0, hi0, lo1, hi1, P, p0,

@@ -54,12 +54,20 @@ from planner.horizon.prune import (
     expand_faces,
     inside_depth,
     nearest_candidates,
+    pieces_clear,
     prune_candidates,
     silhouette_planes,
 )
-from planner.horizon.reach import ReachBoxes, box_max_dot, box_min_dot, reach_boxes
+from planner.horizon.reach import (
+    ReachBoxes,
+    box_max_dot,
+    box_min_dot,
+    reach_boxes,
+    tube_boxes,
+)
+from planner.horizon.reference import shifted_plan
 from planner.horizon.sparse import INF, Assembled, SparseBuilder, full
-from planner.horizon.types import MilpSize, ObstacleSet, StepInput, VehicleLimits
+from planner.horizon.types import CostMapData, MilpSize, ObstacleSet, StepInput, VehicleLimits
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -179,6 +187,11 @@ def build_step_model(inp: StepInput) -> StepModel:
     if reach.empty:
         return _infeasible(inp, "the initial velocity cannot be brought within the limits",
                            reach)
+    # The shifted previous plan centres the search tube and, in 3D, adds a cost point the
+    # warm start can aim at.
+    ref = shifted_plan(inp) if (o.search_tube is not None or d == 3) and prune else None
+    if ref is not None and o.search_tube is not None:
+        reach = tube_boxes(reach, ref.positions, o.search_tube, lim.a_max, h)
 
     B = SparseBuilder()
     P, V, Acc, S = add_motion(B, p0, v0, lim, reach, n, h, o.speed_sides, o.accel_sides,
@@ -247,14 +260,17 @@ def build_step_model(inp: StepInput) -> StepModel:
     all_pts = [m_.points[np.isfinite(m_.costs)] for m_ in maps] + [w1[None, :]]
     big_lo = np.minimum(reach.p_lo[n], np.min(np.vstack(all_pts), axis=0))
     big_hi = np.maximum(reach.p_hi[n], np.max(np.vstack(all_pts), axis=0))
+    los_obstacle = np.ones(len(obs), dtype=bool) if o.line_of_sight_terrain else ~obs.ground
     if len(obs):
-        pre_los = np.flatnonzero(boxes_overlap(big_lo[None], big_hi[None], obs.lo, obs.hi)[0])
+        pre_los = np.flatnonzero(boxes_overlap(big_lo[None], big_hi[None], obs.lo, obs.hi)[0]
+                                 & los_obstacle)
     else:
         pre_los = np.zeros(0, dtype=np.int64)
     lam_map_l, lam_pt_l, lam_x_l, lam_c_l = [], [], [], []
     for mi, cm in enumerate(maps):
         if prune and d == 3:
-            kept = _candidates_3d(inp, mi, reach, obs, pre_los)
+            kept = _candidates_3d(inp, mi, reach, obs, pre_los,
+                                  None if ref is None else ref.positions[n])
         elif prune:
             kept = prune_candidates(cm.points, cm.costs, reach.p_lo[n], reach.p_hi[n], obs,
                                     pre_los)
@@ -331,7 +347,8 @@ def build_step_model(inp: StepInput) -> StepModel:
 
     batches: list[dict[str, NDArray]] = []
     if len(obs):
-        batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, slot_kind, slot_idx, prune)
+        batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, slot_kind, slot_idx, prune,
+                               los_obstacle)
         batches.append(batch)
         extra = first_segment_silhouettes(obs, p0, batch) if o.first_segment_tangents else None
         if extra is not None:
@@ -382,28 +399,49 @@ def build_step_model(inp: StepInput) -> StepModel:
 
 
 def _candidates_3d(inp: StepInput, mi: int, reach: ReachBoxes, obs: ObstacleSet,
-                   pre_los: IntArray) -> IntArray:
+                   pre_los: IntArray, ref_end: FloatArray | None) -> IntArray:
     """Cost points of map ``mi`` kept in 3D: the sound rules of
-    :func:`planner.horizon.prune.prune_candidates` on the ``4 k`` least lower bounds,
-    then the ``k`` least of what remains (of the whole map if nothing remains), and
+    :func:`planner.horizon.prune.prune_candidates` on the ``4 k`` least lower bounds
+    (``32 k``, then the whole map, while nothing remains), then the ``k`` least, and
     the previous step's point, so the shifted warm start stays a solution."""
     cm = inp.goals[mi].cost_map
     n = inp.options.horizon
     r_lo, r_hi = reach.p_lo[n], reach.p_hi[n]
     factor = inscribed_factor(3, inp.options.speed_sides)
     k = CANDIDATES_3D
-    pool = nearest_candidates(cm.points, cm.costs, np.flatnonzero(np.isfinite(cm.costs)),
-                              r_lo, r_hi, factor, 4 * k)
-    sub = pool[prune_candidates(cm.points[pool], cm.costs[pool], r_lo, r_hi, obs, pre_los)]
-    if sub.size == 0:  # all of them hidden: look at the whole map
-        sub = prune_candidates(cm.points, cm.costs, r_lo, r_hi, obs, pre_los)
+    finite = np.flatnonzero(np.isfinite(cm.costs))
+    sub = finite[:0]
+    for size in (4 * k, 32 * k, finite.size):  # widen while all of them are hidden
+        pool = nearest_candidates(cm.points, cm.costs, finite, r_lo, r_hi, factor, size)
+        sub = pool[prune_candidates(cm.points[pool], cm.costs[pool], r_lo, r_hi, obs, pre_los)]
+        if sub.size or pool.size == finite.size:
+            break
     kept = nearest_candidates(cm.points, cm.costs, sub, r_lo, r_hi, factor, k)
+    if ref_end is not None:
+        kept = np.union1d(kept, _best_seen_from(cm, ref_end, obs, pre_los, finite,
+                                                inp.options.line_of_sight_tests))
     w = inp.warm
     if (w is not None and w.cost_point >= 0 and cm.digest and w.cost_digest == cm.digest
             and w.cost_point < cm.costs.size and np.isfinite(cm.costs[w.cost_point])
             and w.cost_point not in kept):
         kept = np.sort(np.append(kept, w.cost_point))
     return kept
+
+
+def _best_seen_from(cm: CostMapData, p: FloatArray, obs: ObstacleSet, items: IntArray,
+                    finite: IntArray, n_test: int) -> IntArray:
+    """The point of least ``|x - p| + c`` whose line from ``p`` passes the line-of-sight
+    test, among the 64 (then 512) least of that sum (empty if none)."""
+    value = np.linalg.norm(cm.points[finite] - p, axis=1) + cm.costs[finite]
+    order = finite[np.argsort(value, kind="stable")]
+    for size in (64, 512):
+        head = order[:size]
+        clear = pieces_clear(obs, items, p, cm.points[head], n_test)
+        if clear.any():
+            return head[np.argmax(clear)][None]
+        if head.size == order.size:
+            break
+    return np.zeros(0, dtype=np.int64)
 
 
 def add_motion(
@@ -447,12 +485,17 @@ def add_motion(
 def obstacle_batch(
     obs: ObstacleSet, p0: FloatArray, lo0: FloatArray, hi0: FloatArray, lo1: FloatArray,
     hi1: FloatArray, slot_kind: IntArray, slot_idx: IntArray, prune: bool,
+    los_obstacle: NDArray[np.bool_],
 ) -> dict[str, NDArray]:
-    """(slot, obstacle) pairs whose slot box meets the obstacle's box, with their faces."""
+    """(slot, obstacle) pairs whose slot box meets the obstacle's box, with their faces.
+
+    Line-of-sight slots only pair with the obstacles of ``los_obstacle``.
+    """
     if prune:
         hit = boxes_overlap(np.minimum(lo0, lo1), np.maximum(hi0, hi1), obs.lo, obs.hi)
     else:
         hit = np.ones((lo0.shape[0], len(obs)), dtype=bool)
+    hit &= (slot_kind != KIND_LOS)[:, None] | los_obstacle[None, :]
     rec_obs = inside_depth(obs, p0) > EPS
     ps, po = np.nonzero(hit)
     owner, face, local = expand_faces(obs, po)

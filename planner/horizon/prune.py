@@ -184,6 +184,36 @@ def prune_candidates(
     return _dominance(points, costs, keep[alive], visible[alive])
 
 
+def pieces_clear(obs: ObstacleSet, items: IntArray, p: FloatArray, x: FloatArray,
+                 n_test: int) -> BoolArray:
+    """``(c,)``: the line ``p -> x[c]`` passes the MILP's line-of-sight test (eqs. 17-18).
+
+    The line is cut into ``n_test`` pieces; each piece must have both ends beyond one
+    face of every obstacle of ``items`` (no margin, as in the MILP). This is the test
+    the step model applies, not the exact one: a line can miss a box and still fail it.
+    """
+    c = x.shape[0]
+    ok = np.ones(c, dtype=bool)
+    if c == 0 or items.size == 0:
+        return ok
+    near = boxes_overlap(np.minimum(x, p), np.maximum(x, p), obs.lo[items], obs.hi[items])
+    ci, oi = np.nonzero(near)
+    if ci.size == 0:
+        return ok
+    owner, face, _ = expand_faces(obs, items[oi])
+    a = obs.A[face]
+    b = obs.b[face] - EPS
+    ap = a @ p
+    ax = np.einsum("ij,ij->i", a, x[ci[owner]])
+    s = np.arange(n_test + 1) / n_test
+    q = ap[:, None] + s[None, :] * (ax - ap)[:, None]  # (faces, n_test + 1)
+    beyond = (q[:, :-1] >= b[:, None]) & (q[:, 1:] >= b[:, None])
+    starts = np.concatenate([[0], np.cumsum(np.bincount(owner, minlength=ci.size))[:-1]])
+    pair_ok = np.all(np.logical_or.reduceat(beyond, starts, axis=0), axis=1)
+    np.logical_and.at(ok, ci, pair_ok)
+    return ok
+
+
 def nearest_candidates(
     points: FloatArray, costs: FloatArray, kept: IntArray, r_lo: FloatArray, r_hi: FloatArray,
     factor: float, k: int,

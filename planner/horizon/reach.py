@@ -74,6 +74,28 @@ def reach_boxes(
     return ReachBoxes(p_lo, p_hi, v_lo, v_hi, empty)
 
 
+def tube_boxes(reach: ReachBoxes, ref_positions: FloatArray, half_width: float,
+               a_max: float, dt: float) -> ReachBoxes:
+    """``reach`` cut down to ``ref_k ± r_k``, ``r_k = max(half_width k / N, a_max Δt²)``.
+
+    ``ref`` is a plan the vehicle can fly from ``p_0`` (the shifted previous plan), so
+    ``ref_k`` lies in ``reach_k`` and every cut box is non-empty: the MILP keeps at least
+    the plans near the one it flew last. An axis whose cut would be empty (only through
+    rounding) keeps its reachable bounds. Velocities are not cut.
+    """
+    n = ref_positions.shape[0] - 1
+    k = np.arange(n + 1, dtype=np.float64)[:, None]
+    r = np.maximum(half_width * k / max(n, 1), a_max * dt * dt)
+    lo = np.maximum(reach.p_lo, ref_positions - r)
+    hi = np.minimum(reach.p_hi, ref_positions + r)
+    bad = lo > hi
+    lo = np.where(bad, reach.p_lo, lo)
+    hi = np.where(bad, reach.p_hi, hi)
+    lo[0] = reach.p_lo[0]
+    hi[0] = reach.p_hi[0]
+    return ReachBoxes(lo, hi, reach.v_lo, reach.v_hi, reach.empty)
+
+
 def box_min_dot(a: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     """Row-wise ``min over the box [lo, hi] of a . p`` for ``(n, d)`` arrays."""
     return np.asarray(np.sum(np.where(a > 0.0, a * lo, a * hi), axis=-1))

@@ -38,6 +38,7 @@ from planner.horizon.model import (
     decode,
 )
 from planner.horizon.prune import boxes_overlap, expand_faces, inside_depth, segments_hit
+from planner.horizon.reference import Reference, shifted_plan
 from planner.horizon.solver import MilpRun, run_highs
 from planner.horizon.types import (
     Binaries,
@@ -47,13 +48,11 @@ from planner.horizon.types import (
     Timings,
 )
 from planner.horizon.warm import (
-    Reference,
     aimed_plan,
     choose_cost_point,
     pick_faces,
     previous_faces,
     reach_choice,
-    shifted_plan,
     warm_start_values,
 )
 

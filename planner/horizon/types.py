@@ -111,7 +111,7 @@ def polytope_to_dict(p: Polytope) -> dict[str, Any]:
         "vertices": encode_array(p.vertices), "lo": encode_array(p.lo),
         "hi": encode_array(p.hi), "known": bool(p.known), "is_box": bool(p.is_box),
         "margin": enc_float(p.margin),
-    }
+    } | ({"ground": True} if p.ground else {})
 
 
 def polytope_from_dict(d: Mapping[str, Any]) -> Polytope:
@@ -119,7 +119,7 @@ def polytope_from_dict(d: Mapping[str, Any]) -> Polytope:
     return Polytope(
         decode_array(d["A"]), decode_array(d["b"]), decode_array(d["vertices"]),
         decode_array(d["lo"]), decode_array(d["hi"]), str(d["id"]), bool(d["known"]),
-        bool(d["is_box"]), dec_float(d["margin"]),
+        bool(d["is_box"]), dec_float(d["margin"]), ground=bool(d.get("ground", False)),
     )
 
 
@@ -271,6 +271,8 @@ class ObstacleSet:
     lo: FloatArray = field(init=False, repr=False)
     hi: FloatArray = field(init=False, repr=False)
     is_box: NDArray[np.bool_] = field(init=False, repr=False)
+    ground: NDArray[np.bool_] = field(init=False, repr=False)
+    """Per obstacle: a terrain box (:attr:`planner.geometry.Polytope.ground`)."""
     keys: tuple[str, ...] = field(init=False, repr=False)
     """Unique key per obstacle (its id, or ``#index`` when missing or repeated)."""
 
@@ -295,6 +297,7 @@ class ObstacleSet:
             hi = np.zeros((0, max(d, 1)))
         start = np.concatenate([[0], np.cumsum(counts)]).astype(np.int64)
         is_box = np.array([bool(p.is_box) for p in polys], dtype=bool)
+        ground = np.array([bool(p.ground) for p in polys], dtype=bool)
         seen: set[str] = set()
         keys = []
         for i, p in enumerate(polys):
@@ -302,7 +305,7 @@ class ObstacleSet:
             seen.add(k)
             keys.append(k)
         for name, val in (("A", A), ("b", b), ("face_start", start), ("lo", lo), ("hi", hi),
-                          ("is_box", is_box)):
+                          ("is_box", is_box), ("ground", ground)):
             val.setflags(write=False)
             object.__setattr__(self, name, val)
         object.__setattr__(self, "keys", tuple(keys))
@@ -329,6 +332,8 @@ class ObstacleSet:
             h = hashlib.sha256(b"skein.obstacleset.v1")
             for p in self.polytopes:
                 h.update(p.id.encode() + b"\0" + bytes([p.known, p.is_box]))
+                if p.ground:  # (only then, so the digests of sets without terrain stay)
+                    h.update(b"ground")
                 for arr in (p.A, p.b, p.vertices, p.lo, p.hi, np.array([p.margin])):
                     h.update(np.array(arr.shape, dtype="<i8").tobytes())
                     h.update(np.ascontiguousarray(arr, dtype="<f8").tobytes())
@@ -380,6 +385,11 @@ class StepOptions:
     """n of the acceleration polygon."""
     line_of_sight_tests: int = 4
     """N_test: pieces of the terminal line p_N -> x_opt, each checked with shared binaries."""
+    line_of_sight_terrain: bool = True
+    """Check the terminal line against terrain boxes too. False leaves them out of the
+    line-of-sight test (eqs. 17-18) only: the trajectory itself still avoids them. A line
+    through a hill makes the cost-to-go optimistic but cannot trap the vehicle (it can
+    always climb over terrain), and over a DEM these pairs were most of the binaries."""
     waypoint_tolerance: float = 1.0
     """ε: w1 counts as reached within this ∞-norm distance [m]."""
     waypoint_margin: float | None = None
@@ -409,6 +419,13 @@ class StepOptions:
     recovery_weight: float = 100.0
     """Penalty [s/m] of the slack that lets a vehicle that starts inside an obstacle's
     margin (or closer than d_sep to another UAV, or below the floor) plan its way out."""
+    search_tube: float | None = None
+    """Half-width [m] at step N of the box around the shifted previous plan that the new
+    plan must stay in (``search_tube k / N`` at step ``k``, never less than
+    ``a_max Δt²``), None: the whole reachable box. Over terrain the reachable box holds
+    hundreds of terrain boxes and each brings its face binaries; the tube keeps only
+    those near where the vehicle was going. It removes plans, never adds one: every plan
+    is still collision-free and within the limits (see :func:`planner.horizon.reach.tube_boxes`)."""
     corridor_max_iter: int = 4000
     """OSQP iteration cap of the fallback (deterministic, no wall clock)."""
     corridor_slack_weight: float = 1000.0
@@ -437,6 +454,9 @@ class StepOptions:
             x = getattr(self, name)
             if not (math.isfinite(x) and x >= 0.0):
                 raise StepInputError(f"options.{name}: must be finite and >= 0, got {x!r}")
+        if self.search_tube is not None and not (
+                math.isfinite(self.search_tube) and self.search_tube > 0.0):
+            raise StepInputError(f"options.search_tube: must be > 0, got {self.search_tube!r}")
         if not math.isfinite(self.altitude_reference):
             raise StepInputError("options.altitude_reference: must be finite")
 
@@ -450,9 +470,10 @@ class StepOptions:
         kw: dict[str, Any] = dict(
             dt=pl.dt, horizon=pl.horizon, speed_sides=pl.speed_sides,
             accel_sides=pl.accel_sides, line_of_sight_tests=pl.line_of_sight_tests,
+            line_of_sight_terrain=pl.line_of_sight_terrain,
             waypoint_tolerance=pl.waypoint_tolerance, smoothing=pl.smoothing,
             altitude_weight=scenario.weights.altitude if scenario.dim == 3 else 0.0,
-            altitude_reference=float(z_ref),
+            altitude_reference=float(z_ref), search_tube=pl.search_tube,
         )
         kw.update(overrides)
         return cls(**kw)

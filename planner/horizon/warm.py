@@ -22,44 +22,18 @@ new state do not make the start useless, and an impossible one is dropped.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 from numpy.typing import NDArray
 
 from planner.horizon.brake import safe_rollout
 from planner.horizon.model import KIND_LOS, KIND_TRAJ, StepModel
+from planner.horizon.reference import Reference
 from planner.horizon.types import StepInput, WarmStart
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
 
 _TOL = 1e-6
-
-
-@dataclass(frozen=True, eq=False)
-class Reference:
-    """A limit-safe plan from the current state: the shifted previous plan or a brake plan."""
-
-    positions: FloatArray
-    velocities: FloatArray
-    accelerations: FloatArray
-
-
-def shifted_plan(inp: StepInput) -> Reference | None:
-    """The previous plan shifted by one step and rolled out from the measured state."""
-    w = inp.warm
-    if w is None or w.accelerations.shape[0] == 0:
-        return None
-    n = inp.options.horizon
-    d = inp.dim
-    prev = w.accelerations[1:]
-    acc = np.zeros((n, d))
-    m = min(n, prev.shape[0])
-    acc[:m] = prev[:m]
-    pos, vel, acc = safe_rollout(inp.position, inp.velocity, acc, inp.limits, inp.options.dt,
-                                 inp.floor_z)
-    return Reference(pos, vel, acc)
 
 
 def aimed_plan(inp: StepInput, model: StepModel) -> Reference:
