@@ -1,8 +1,9 @@
 """The leader: splits the waypoints between the live UAVs, watches them, reassigns on loss.
 
-Agents publish their state (with every waypoint they visited), visit reports and a
-liveliness token; the leader publishes one Assignment per UAV under a mission epoch and
-re-sends it at 1 Hz (zenoh keeps nothing for late joiners).
+Agents publish their state (with every waypoint they visited, and every visit they know
+of by any UAV), visit reports and a liveliness token; the leader publishes one Assignment
+per UAV under a mission epoch, with every visit it knows of, and re-sends it at 1 Hz
+(zenoh keeps nothing for late joiners).
 
 `LeaderCore` holds every decision and no I/O: events come in with `now` (seconds on a
 monotonic clock), and `tick(now, stamp_ns)` returns an `Outbox` of what to publish, what
@@ -14,16 +15,25 @@ the asyncio runtime around the core.
 Decisions:
 
 - Fleet: a UAV is *present* while its liveliness token is alive, its latest state is
-  younger than `stale_after_s`, and it has not been in failsafe for `failsafe_grace_s`.
-  It is *ready* to be given waypoints when present and in a flying-capable mode.
+  younger than `stale_after_s`, and it has not reported a fault mode (`FAULT_MODES`:
+  failsafe, i.e. its autopilot link lost or the autopilot out of offboard; stalled, i.e.
+  holding because planning misses its budget) for longer than `failsafe_grace_s`. Such
+  an agent is alive but its vehicle holds: for tasking it is lost. It is *ready* to be
+  given waypoints when present and in a flying-capable mode (`READY_MODES`).
 - Start: the first assignment is made when every scenario UAV is ready, or after
   `fleet_timeout_s` with those ready. A leader that sees states with an epoch > 0 joined
   a mission in progress (it was restarted): it listens `rebuild_window_s`, takes the union
-  of the visited waypoints and an epoch above every one seen, and reassigns the rest.
+  of the visits (each state's own and known visits: those of UAVs gone since the
+  restart included) and an epoch above every one seen, and reassigns the rest.
 - Reassignment: a fleet member no longer present is dropped (and told to hold), a ready
-  UAV outside the fleet joins; the unvisited waypoints are split again, from the current
-  positions, under a new epoch. Each UAV keeps, first, the waypoint it is flying to, so
-  that a reassignment never sends two UAVs to the waypoint one of them is about to reach.
+  UAV outside the fleet that was never dropped joins; the unvisited waypoints are split
+  again, from the current positions, under a new epoch. Each UAV keeps, first, the
+  waypoint it is flying to, so that a reassignment never sends two UAVs to the waypoint
+  one of them is about to reach.
+- A dropped UAV that is ready again (its fault cleared, its agent back) is on *standby*:
+  it keeps holding, and its return alone does not reassign (the waypoints it had are
+  flown by others now, and a UAV that just failed may fail again). It joins at the next
+  reassignment made for another reason, or at once if no fleet member is left.
 - A waypoint visited by a UAV other than the one it is assigned to (a report that
   crossed a reassignment) is struck from the other's route under a new epoch.
 - When every waypoint is visited, every present UAV is commanded to hold (or land) under
@@ -35,7 +45,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
 from comms.messages import (
@@ -45,7 +55,10 @@ from comms.messages import (
     Command,
     ObstacleDiscovered,
     UavState,
+    UavVisits,
     WaypointVisited,
+    group_visits,
+    visit_pairs,
 )
 from planner.scenario import Scenario
 
@@ -55,6 +68,11 @@ DEFAULT_LEADER_ID = "leader"
 READY_MODES = frozenset(
     {AgentMode.IDLE, AgentMode.TAKING_OFF, AgentMode.FLYING, AgentMode.HOLDING}
 )
+#: Modes in which an agent is alive but its vehicle holds for a fault (with what each
+#: means): beyond `LeaderSettings.failsafe_grace_s` the UAV is lost for tasking.
+FAULT_DETAIL = {AgentMode.FAILSAFE: "autopilot link lost or out of offboard",
+                AgentMode.STALLED: "planning misses its budget"}
+FAULT_MODES = frozenset(FAULT_DETAIL)
 
 
 class LeaderSettingsError(ValueError):
@@ -72,7 +90,9 @@ class LeaderSettings:
     stale_after_s: float = 3.0
     """A UAV whose latest state is older than this is lost (> 0)."""
     failsafe_grace_s: float = 3.0
-    """A UAV in failsafe mode for longer than this is lost (>= 0)."""
+    """A UAV reporting a fault mode (`FAULT_MODES`) for longer than this is lost for
+    tasking (>= 0): long enough for a short link drop or a few slow solves to pass
+    unnoticed (the agent takes over again by itself), short against a mission."""
     rebuild_window_s: float = 2.0
     """How long a leader joining a mission in progress listens before reassigning (>= 0)."""
     republish_period_s: float = 1.0
@@ -129,7 +149,8 @@ class VisitRecord:
 
     waypoint_id: str
     uav_id: str
-    mission_epoch: int
+    mission_epoch: int | None
+    """Epoch of the visit report; None when learned second hand (known visits)."""
     seen_at: float
     """Leader's clock when the leader first learned of it."""
 
@@ -153,7 +174,8 @@ class UavView:
     token: bool = False
     state: UavState | None = None
     state_at: float | None = None
-    failsafe_since: float | None = None
+    fault_since: float | None = None
+    """Leader's clock when the UAV began reporting a fault mode (None: not in one)."""
 
 
 @dataclass(frozen=True)
@@ -183,6 +205,9 @@ class LeaderCore:
         self.epoch = 0
         self.max_seen_epoch = 0
         self.fleet: tuple[str, ...] = ()
+        self.dropped: set[str] = set()
+        """UAVs dropped from the fleet as lost, or seen in a fault mode beyond the grace,
+        and not assigned since: on standby when ready again."""
         self.routes: dict[str, tuple[str, ...]] = {}
         self.current: dict[str, Assignment] = {}
         self.history: list[Reassignment] = []
@@ -204,6 +229,7 @@ class LeaderCore:
         self._log: list[str] = []
         self._strip_needed = False
         self._waiting_logged = False
+        self._known_cache: tuple[int, tuple[UavVisits, ...]] = (0, ())
 
     # --- events ---------------------------------------------------------------------
 
@@ -222,17 +248,22 @@ class LeaderCore:
             return
         view.state = state
         view.state_at = now
-        if state.mode is AgentMode.FAILSAFE:
-            if view.failsafe_since is None:
-                view.failsafe_since = now
+        if state.mode in FAULT_MODES:
+            if view.fault_since is None:
+                view.fault_since = now
         else:
-            view.failsafe_since = None
+            view.fault_since = None
         if state.mission_epoch > self.max_seen_epoch:
             self.max_seen_epoch = state.mission_epoch
         if state.mission_epoch > 0 and self._in_progress_since is None and self.epoch == 0:
             self._in_progress_since = now
         for waypoint_id in state.visited_waypoint_ids:
             self._visit(waypoint_id, state.uav_id, state.mission_epoch, now)
+        for uav_id, waypoint_id in visit_pairs(state.known_visits):
+            if uav_id not in self.views:
+                self._unknown(f"known visit by unknown UAV {uav_id!r}")
+                continue
+            self._visit(waypoint_id, uav_id, None, now)
 
     def on_visit(self, visit: WaypointVisited, now: float) -> None:
         if visit.uav_id not in self.views:
@@ -274,7 +305,7 @@ class LeaderCore:
         if self.unknown_reports == 1:
             self._log.append(f"ignoring {what} (not in the scenario); further ones counted")
 
-    def _visit(self, waypoint_id: str, uav_id: str, epoch: int, now: float) -> None:
+    def _visit(self, waypoint_id: str, uav_id: str, epoch: int | None, now: float) -> None:
         if waypoint_id not in self._positions:
             self._unknown(f"visit of unknown waypoint {waypoint_id!r}")
             return
@@ -319,9 +350,10 @@ class LeaderCore:
         age = now - view.state_at
         if age > self.settings.stale_after_s:
             return f"state stale for {age:.1f} s"
-        if view.failsafe_since is not None and \
-                now - view.failsafe_since > self.settings.failsafe_grace_s:
-            return f"in failsafe for {now - view.failsafe_since:.1f} s"
+        if view.fault_since is not None and \
+                now - view.fault_since > self.settings.failsafe_grace_s:
+            mode = view.state.mode
+            return f"{mode.value} for {now - view.fault_since:.1f} s: {FAULT_DETAIL[mode]}"
         return None
 
     def ready(self, uav_id: str, now: float) -> bool:
@@ -338,6 +370,7 @@ class LeaderCore:
         """Decide, and return what to publish and print now."""
         out = Outbox()
         if self.phase is not Phase.DONE:
+            self._note_faults(now)
             self._apply_result(now, stamp_ns)
             if self.phase is Phase.WAITING:
                 self._tick_waiting(now, stamp_ns, out)
@@ -349,6 +382,14 @@ class LeaderCore:
         out.log, self._log = self._log, []
         out.done = self.phase is Phase.DONE
         return out
+
+    def _note_faults(self, now: float) -> None:
+        """A UAV whose fault outlasted the grace stands by when it recovers, also one that
+        this leader never assigned (restarted, it did not see the UAV's route)."""
+        for u, view in self.views.items():
+            if view.fault_since is not None and \
+                    now - view.fault_since > self.settings.failsafe_grace_s:
+                self.dropped.add(u)
 
     def _tick_waiting(self, now: float, stamp_ns: int, out: Outbox) -> None:
         ready = self.ready_uavs(now)
@@ -387,12 +428,15 @@ class LeaderCore:
         if self._pending is not None:
             return
         lost = {u: r for u in self.fleet if (r := self.loss_reason(u, now)) is not None}
-        joined = [u for u in self.ready_uavs(now) if u not in self.fleet]
-        if lost or joined:
-            staying = [u for u in self.views
-                       if (u in self.fleet and u not in lost) or u in joined]
+        outside = [u for u in self.ready_uavs(now) if u not in self.fleet]
+        joined = [u for u in outside if u not in self.dropped]
+        standby = [u for u in outside if u in self.dropped]
+        left = [u for u in self.fleet if u not in lost]
+        if lost or joined or (standby and not left):
+            staying = [u for u in self.views if u in left or u in outside]
             parts = [f"{u} lost ({r})" for u, r in lost.items()]
             parts += [f"{u} joined" for u in joined]
+            parts += [f"{u} back from standby" for u in standby]
             reason = "; ".join(parts)
             if not staying:
                 self._drop_all(now, stamp_ns, reason)
@@ -498,6 +542,7 @@ class LeaderCore:
         """Make `routes` the current assignment under a new epoch; UAVs that are not in it
         but have a token are told to hold."""
         self.epoch = max(self.epoch, self.max_seen_epoch) + 1
+        self.dropped = (self.dropped | {u for u in self.fleet if u not in routes}) - set(routes)
         self.fleet = tuple(routes)
         self.routes = dict(routes)
         current = {u: self._assignment(u, Command.FLY, r, stamp_ns) for u, r in routes.items()}
@@ -525,12 +570,23 @@ class LeaderCore:
                             for w in route),
             obstacle_map_version=self.obstacle_map_version,
             stamp_ns=stamp_ns,
+            known_visits=self._known_visits(),
         )
+
+    def _known_visits(self) -> tuple[UavVisits, ...]:
+        """Every visit known, by first visitor (what the assignments carry)."""
+        if self._known_cache[0] != len(self.visits):
+            self._known_cache = (len(self.visits), group_visits(
+                (v.uav_id, w) for w, v in self.visits.items()))
+        return self._known_cache[1]
 
     def _republish(self, now: float, out: Outbox) -> None:
         if self.current and (self._last_publish is None or
                              now - self._last_publish >= self.settings.republish_period_s):
             self._last_publish = now
+            known = self._known_visits()
+            self.current = {u: a if a.known_visits is known else replace(a, known_visits=known)
+                            for u, a in self.current.items()}
             out.assignments.extend(self.current.values())
         if self._new_obstacles:
             out.obstacles.extend(self._new_obstacles)
@@ -602,6 +658,7 @@ class LeaderSummary:
 
 __all__ = [
     "DEFAULT_LEADER_ID",
+    "FAULT_MODES",
     "READY_MODES",
     "AssignRequest",
     "LeaderCore",

@@ -15,7 +15,11 @@ task lives exactly as long as the agent, the first failure cancels the rest):
   publishes the plan. A step not back by its deadline is an overrun; two in a
   row command hold (zero velocity) until planning keeps time again, so the
   autopilot never keeps flying a stale velocity (MAVSDK re-sends the last one).
-- state (``state_rate_hz``, ≥ 5 Hz) and status (1 Hz) publications.
+- state (``state_rate_hz``, ≥ 5 Hz) and status (1 Hz) publications. The state carries,
+  besides this UAV's own visits, every visit the agent knows of
+  (:class:`agent.visit_book.VisitBook`: the others' visit reports and states, the
+  known visits of its assignments), so that a restarted leader learns from any live
+  agent the visits of UAVs gone since.
 - watchdog: ``WATCHDOG=1`` to systemd while the control loop and the planner
   are healthy.
 
@@ -26,8 +30,10 @@ budget budget / s, and plans go out with ``dt_s`` = Δt / s so that every time i
 the messages is wall time.
 
 Modes (:class:`comms.AgentMode`): STARTING → TAKING_OFF (or IDLE while waiting for
-someone else to take off) → FLYING / HOLDING in offboard; LANDING → LANDED on a
-land command; FAILSAFE when the link is lost or the autopilot leaves offboard.
+someone else to take off) → FLYING / HOLDING in offboard (STALLED: holding with
+waypoints left because planning missed its budget twice in a row); LANDING → LANDED
+on a land command; FAILSAFE when the link is lost or the autopilot leaves offboard.
+The leader treats STALLED and FAILSAFE that last as lost for tasking.
 From FAILSAFE the agent takes over again when the link is back and the vehicle
 is in the air holding (PX4's own failsafe); any other mode (a pilot's) it leaves
 alone.
@@ -58,6 +64,7 @@ from agent.route import AssignmentOutcome, RouteState
 from agent.sdnotify import SdNotifier
 from agent.setpoint_stream import GapMeter, PlanTrack, compose_setpoint, sanitise_velocity
 from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError, VehicleTelemetry
+from agent.visit_book import VisitBook
 from comms.codec import DropReason
 from comms.keys import KeyKind
 from comms.messages import (
@@ -163,6 +170,8 @@ class UavAgent:
         self.route = RouteState(self.uav_id, {w.id: w.position for w in scenario.waypoints},
                                 scenario.planning.waypoint_tolerance)
         self.peers = PeerTable(self.uav_id, self.dim, stale_s=max(3.0, 3 * self.dt_wall_s))
+        self.known_visits = VisitBook((v.id for v in scenario.vehicles),
+                                      (w.id for w in scenario.waypoints))
         enlarged = scenario.enlarged_obstacles()
         self._scenario_obstacles = {o.id: o for o in enlarged if o.id}
         self._unknown = [o for o in enlarged if not o.known]
@@ -221,8 +230,9 @@ class UavAgent:
     @property
     def mode(self) -> AgentMode:
         if self._base_mode is AgentMode.FLYING:
-            return AgentMode.FLYING if self.route.flying and not self._stalled \
-                else AgentMode.HOLDING
+            if self._stalled:
+                return AgentMode.STALLED
+            return AgentMode.FLYING if self.route.flying else AgentMode.HOLDING
         return self._base_mode
 
     @property
@@ -348,6 +358,7 @@ class UavAgent:
         session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), self._on_obstacle)
         session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), self._on_plan)
         session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), self._on_state)
+        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), self._on_visit)
 
     def _publish(self, message: Any) -> None:
         if self.session is None:
@@ -366,6 +377,8 @@ class UavAgent:
         msg = rx.message
         if not isinstance(msg, Assignment):
             return
+        if msg.uav_id == self.uav_id:
+            self.known_visits.note_assignment(msg)  # whatever its epoch: visits are facts
         decision = self.route.apply(msg)
         if decision.outcome is not AssignmentOutcome.ACCEPTED:
             if decision.outcome is not AssignmentOutcome.SAME_EPOCH:
@@ -413,6 +426,13 @@ class UavAgent:
         # used of them is in its record (the others' positions).
         if isinstance(rx.message, UavState) and rx.message.uav_id != self.uav_id:
             self.peers.add_state(rx.message, time.time())
+            self.known_visits.note_state(rx.message)
+
+    def _on_visit(self, rx: Received) -> None:
+        # Not recorded either: a visit report changes no solve, only what this agent's
+        # state tells a restarted leader.
+        if isinstance(rx.message, WaypointVisited) and rx.message.uav_id != self.uav_id:
+            self.known_visits.note_report(rx.message)
 
     def _learn(self, obstacle: Polytope) -> None:
         self._known_ids.add(obstacle.id)
@@ -608,6 +628,7 @@ class UavAgent:
     def _check_visits(self, here: np.ndarray) -> None:
         for waypoint in self.route.check_visits(here):
             _log.info("%s: visited %s", self.uav_id, waypoint)
+            self.known_visits.note(self.uav_id, waypoint)
             if self._recorder is not None:
                 now_ns = time.time_ns()
                 self._record(self._recorder.visit, self.uav_id, waypoint,
@@ -786,7 +807,8 @@ class UavAgent:
                 uav_id=self.uav_id, stamp_ns=stamp, mission_epoch=self.route.epoch,
                 mode=self.mode, position_enu_m=position, velocity_enu_m_s=velocity,
                 next_waypoint_index=self.route.next_index, next_waypoint_id=self.route.next_id,
-                visited_waypoint_ids=self.route.visited)
+                visited_waypoint_ids=self.route.visited,
+                known_visits=self.known_visits.groups())
         except ValueError as exc:  # e.g. NaN telemetry before the estimator converged
             _log.debug("state not published: %s", exc)
             return

@@ -38,7 +38,8 @@ from comms.fields import (
 from comms.keys import KeyExprError, parse_key, sender_id
 from comms.messages import MESSAGE_TYPES, Message
 
-#: Largest payload decoded, bytes. The largest valid message is about 0.3 MB.
+#: Largest payload decoded, bytes. The largest valid message (a UavState at every limit,
+#: known visits included) is about 0.65 MB.
 MAX_PAYLOAD_BYTES = 1 << 20
 
 _ENVELOPE = frozenset({"schema", "version"})

@@ -17,11 +17,18 @@ Every message is a frozen dataclass built with keyword arguments; construction c
 and normalises every field (lists and numpy arrays become tuples of floats), so a
 message that exists is valid. The wire form (`comms.codec`) is a flat JSON object with
 the envelope fields `schema` (e.g. "skein.UavState") and `version` first.
+
+Versions: the codec reads exactly the version of each type that it writes, so peers of
+one swarm run one protocol version; a peer of another version has its messages dropped
+and counted as `bad_version` (never misread). Version 2 of UavState and Assignment adds
+`known_visits` (every visit the sender knows of, by visiting UAV), and version 2 of
+UavState and AgentStatus adds the mode `stalled`; the other types are at version 1.
 """
 
 from __future__ import annotations
 
 import math
+from collections.abc import Iterable, Iterator
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, ClassVar
@@ -46,9 +53,12 @@ from comms.fields import (
 
 SCHEMA_PREFIX = "skein."
 
-#: Longest list of waypoints in one assignment, of visited ids in one state.
+#: Longest list of waypoints in one assignment, of visited ids in one state (and of
+#: known visits in one message, all UAVs together).
 MAX_WAYPOINTS = 1024
 MAX_VISITED = 4096
+#: Most UAVs named in one message's known visits.
+MAX_VISITORS = 1024
 #: Longest planned horizon (points, i.e. N + 1).
 MAX_HORIZON_POINTS = 1001
 MAX_HALFSPACES = 256
@@ -73,10 +83,11 @@ class AgentMode(StrEnum):
     IDLE = "idle"  # ready, on the ground, no assignment flown yet
     TAKING_OFF = "taking_off"
     FLYING = "flying"  # following its assignment in offboard
-    HOLDING = "holding"  # holding position (commanded, mission done, or planning stalled)
+    HOLDING = "holding"  # holding position (commanded, mission done, or nothing to fly)
     LANDING = "landing"
     LANDED = "landed"
     FAILSAFE = "failsafe"  # lost the autopilot link or the autopilot left offboard
+    STALLED = "stalled"  # holding in offboard with waypoints left: planning misses its budget
 
 
 class PlanStatus(StrEnum):
@@ -117,6 +128,57 @@ class Message(Record):
     SCHEMA_VERSION: ClassVar[int] = 1
 
 
+# --- known visits (in states and assignments) ---------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class UavVisits(Record):
+    """The waypoints one UAV is known to have visited."""
+
+    uav_id: str = field(metadata=meta(Str(), "UAV that visited them"))
+    waypoint_ids: tuple[str, ...] = field(
+        metadata=meta(
+            Array(Str(), min_items=1, max_items=MAX_VISITED),
+            "waypoints it visited, in the order they became known",
+        )
+    )
+
+    def check_semantics(self) -> None:
+        unique(self.waypoint_ids, "waypoint_ids", "waypoint id")
+
+
+def _known_visits(description: str) -> Any:
+    return field(
+        default=(),
+        metadata=meta(Array(Nested(UavVisits), max_items=MAX_VISITORS), description),
+    )
+
+
+def _check_known_visits(groups: tuple[UavVisits, ...]) -> None:
+    unique([g.uav_id for g in groups], "known_visits", "UAV id")
+    total = sum(len(g.waypoint_ids) for g in groups)
+    if total > MAX_VISITED:
+        raise SemanticError(
+            "semantic", "known_visits", f"{total} visits in all, more than {MAX_VISITED}"
+        )
+
+
+def group_visits(pairs: Iterable[tuple[str, str]]) -> tuple[UavVisits, ...]:
+    """(UAV id, waypoint id) pairs as `known_visits`: one entry per UAV in the order the
+    UAVs first appear, each waypoint once per UAV in first-seen order."""
+    by_uav: dict[str, dict[str, None]] = {}
+    for uav_id, waypoint_id in pairs:
+        by_uav.setdefault(uav_id, {})[waypoint_id] = None
+    return tuple(UavVisits(uav_id=u, waypoint_ids=tuple(w)) for u, w in by_uav.items())
+
+
+def visit_pairs(groups: Iterable[UavVisits]) -> Iterator[tuple[str, str]]:
+    """The (UAV id, waypoint id) pairs of `known_visits`."""
+    for group in groups:
+        for waypoint_id in group.waypoint_ids:
+            yield group.uav_id, waypoint_id
+
+
 # --- assignment ---------------------------------------------------------------------
 
 
@@ -134,6 +196,7 @@ class Assignment(Message):
     `mission_epoch` is older than the one it flies."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.Assignment"
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     mission_epoch: int = _epoch("assignment generation; each reassignment increments it")
     leader_id: str = field(metadata=meta(Str(), "id of the leader that issued it"))
@@ -149,9 +212,14 @@ class Assignment(Message):
         metadata=meta(Int(), "version of the leader's obstacle map it assumes")
     )
     stamp_ns: int = _stamp()
+    known_visits: tuple[UavVisits, ...] = _known_visits(
+        "every visit the leader knows of in this mission, by visiting UAV (empty: none), "
+        "so that every agent learns them"
+    )
 
     def check_semantics(self) -> None:
         unique([w.waypoint_id for w in self.waypoints], "waypoints", "waypoint id")
+        _check_known_visits(self.known_visits)
 
     @property
     def waypoint_ids(self) -> tuple[str, ...]:
@@ -164,9 +232,11 @@ class Assignment(Message):
 @dataclass(frozen=True, kw_only=True, slots=True)
 class UavState(Message):
     """A UAV's estimated state, published by its agent at 5 Hz or more. Also carries
-    what a restarted leader needs to rebuild its view (epoch, visited waypoints)."""
+    what a restarted leader needs to rebuild its view (epoch, its own visits, and every
+    visit it knows of, even those of UAVs gone since)."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.UavState"
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     uav_id: str = field(metadata=meta(Str(), "UAV id"))
     stamp_ns: int = _stamp()
@@ -189,9 +259,14 @@ class UavState(Message):
             "every waypoint this UAV has visited in this mission, oldest first, all epochs",
         )
     )
+    known_visits: tuple[UavVisits, ...] = _known_visits(
+        "every visit its agent knows of in this mission, by visiting UAV: its own, those "
+        "reported by the others (visit reports, their states) and those in its assignments"
+    )
 
     def check_semantics(self) -> None:
         unique(self.visited_waypoint_ids, "visited_waypoint_ids", "waypoint id")
+        _check_known_visits(self.known_visits)
 
 
 # --- planned horizon ----------------------------------------------------------------
@@ -403,6 +478,7 @@ class AgentStatus(Message):
     """An agent's health and counters, published at about 1 Hz."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.AgentStatus"
+    SCHEMA_VERSION: ClassVar[int] = 2
 
     uav_id: str = field(metadata=meta(Str(), "UAV id"))
     stamp_ns: int = _stamp()
@@ -467,6 +543,9 @@ def message_type(schema_name: str) -> type[Message]:
 
 __all__ = [
     "INT64_MAX",
+    "MAX_VISITED",
+    "MAX_VISITORS",
+    "MAX_WAYPOINTS",
     "MESSAGE_TYPES",
     "AgentMode",
     "AgentStatus",
@@ -483,6 +562,9 @@ __all__ = [
     "PlannedHorizon",
     "PolytopeGeometry",
     "UavState",
+    "UavVisits",
     "WaypointVisited",
+    "group_visits",
     "message_type",
+    "visit_pairs",
 ]

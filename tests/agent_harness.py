@@ -1,6 +1,8 @@
 """Real parts for the agent's integration tests: a simulated vehicle on a free UDP port,
 MAVSDK over real UDP (optionally through a relay the test can cut), a zenoh loopback
-hub acting as the leader, and the agent running as a task of the test's event loop."""
+hub acting as the leader, and the agent running as a task of the test's event loop;
+and `RelayedSwarm`, the whole local swarm (agent.swarm) with a cuttable relay between
+every vehicle and its agent."""
 
 from __future__ import annotations
 
@@ -19,6 +21,7 @@ from typing import Any
 
 from agent.agent_config import AgentConfig
 from agent.cmd_sim import vehicle_specs
+from agent.swarm import LocalSwarm, SwarmOptions
 from agent.uav_agent import UavAgent
 from comms.config import free_local_port, loopback_settings
 from comms.messages import AssignedWaypoint, Assignment, Command, Message
@@ -78,14 +81,14 @@ def write_scenario(directory: Path) -> Path:
 class UdpRelay:
     """Forwards MAVLink datagrams between a vehicle and MAVSDK; `cut()` drops them all.
 
-    The vehicle sends to `vehicle_port`; the relay forwards to MAVSDK on `mavsdk_port`
-    and MAVSDK's answers back to the vehicle.
+    The vehicle sends to `vehicle_port` (a free one, unless given); the relay forwards to
+    MAVSDK on `mavsdk_port` and MAVSDK's answers back to the vehicle.
     """
 
-    def __init__(self, mavsdk_port: int) -> None:
+    def __init__(self, mavsdk_port: int, vehicle_port: int = 0) -> None:
         self.mavsdk_addr = ("127.0.0.1", mavsdk_port)
         self._vehicle_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
-        self._vehicle_side.bind(("127.0.0.1", 0))
+        self._vehicle_side.bind(("127.0.0.1", vehicle_port))
         self._mavsdk_side = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._mavsdk_side.bind(("127.0.0.1", 0))
         self.vehicle_port = int(self._vehicle_side.getsockname()[1])
@@ -250,6 +253,30 @@ async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = Fals
                 the_relay.close()
 
 
+class RelayedSwarm(LocalSwarm):
+    """`skein swarm`'s processes, each agent reaching its vehicle through a `UdpRelay`
+    (`relays[uav_id].cut()` cuts that vehicle's MAVLink link, both ways)."""
+
+    def __init__(self, options: SwarmOptions, *, log: Callable[[str], None] = print) -> None:
+        super().__init__(options, log=log)
+        self.relays: dict[str, UdpRelay] = {}
+
+    def _write_agent_config(self, uav_id: str, port: int) -> Path:
+        # The vehicle sends to `port` (where the agent would listen): the relay takes it,
+        # and the agent's MAVSDK listens behind the relay instead.
+        relay = UdpRelay(free_udp_port(), vehicle_port=port)
+        self.relays[uav_id] = relay
+        return super()._write_agent_config(uav_id, relay.mavsdk_addr[1])
+
+    async def close(self) -> None:
+        try:
+            await super().close()
+        finally:
+            for relay in self.relays.values():
+                relay.close()
+            self.relays = {}
+
+
 def run(body: Callable[[], Any], timeout_s: float = 90.0) -> Any:
     async def bounded() -> Any:
         return await asyncio.wait_for(body(), timeout_s)
@@ -261,6 +288,7 @@ __all__ = [
     "ALTITUDE_2D_M",
     "SWARM",
     "Flight",
+    "RelayedSwarm",
     "UdpRelay",
     "eventually",
     "flight",

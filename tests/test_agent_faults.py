@@ -4,10 +4,18 @@ from __future__ import annotations
 
 import asyncio
 import time
+from dataclasses import replace
 
 import pytest
 
-from comms.messages import AgentMode, AgentStatus
+from comms.messages import (
+    AgentMode,
+    AgentStatus,
+    UavState,
+    WaypointVisited,
+    group_visits,
+    visit_pairs,
+)
 from replay.vehicle_model import Mode
 from tests.agent_harness import eventually, flight, run
 
@@ -25,7 +33,7 @@ def test_a_stalled_planner_commands_hold_then_flight_resumes(tmp_path) -> None:
             assert agent.route.visited == ()
             # Block the planner's single worker thread: every step now queues behind it.
             blocked = asyncio.create_task(agent.worker.run(time.sleep, 3.0))
-            took = await eventually(lambda: agent.mode is AgentMode.HOLDING, 1.5,
+            took = await eventually(lambda: agent.mode is AgentMode.STALLED, 1.5,
                                     "hold commanded")
             assert agent.detail == "planning stalled: holding"
             assert agent.counters().overruns >= 2
@@ -37,8 +45,13 @@ def test_a_stalled_planner_commands_hold_then_flight_resumes(tmp_path) -> None:
             assert snap.mode is Mode.OFFBOARD and snap.failsafe_count == 0  # our hold, not PX4's
             await eventually(
                 lambda: any(isinstance(s, AgentStatus) and s.consecutive_overruns >= 2
-                            and s.mode is AgentMode.HOLDING for s in f.messages("status")),
+                            and s.mode is AgentMode.STALLED for s in f.messages("status")),
                 1.5, "stall reported")
+            # ... and in its state, which the leader watches (a fault mode: after a grace
+            # the leader gives the waypoints left to others)
+            stalled = [s for s in f.messages("state")
+                       if isinstance(s, UavState) and s.mode is AgentMode.STALLED]
+            assert stalled and stalled[-1].next_waypoint_id == "wp1"
             await blocked
             await eventually(lambda: agent.mode is AgentMode.FLYING, 1.0, "flying again")
             await eventually(lambda: agent.route.visited == ("wp1", "wp2"), 20.0, "route done")
@@ -93,9 +106,19 @@ def test_a_restarted_agent_takes_over_the_vehicle_in_the_air(tmp_path) -> None:
             await f.wait_holding(15.0)
             assert f.sim.snapshot().mode is Mode.OFFBOARD
             assert agent.counters().plan_steps == 0 and agent.route.epoch == 0
-            # the leader re-sends the unvisited waypoints (its view: wp1 done) under a new epoch
-            await f.send(f.assignment(2, ["wp2", "wp3"]))
+            assert len(agent.known_visits) == 0  # a new process: it remembers nothing
+            # the leader re-sends the unvisited waypoints (its view: wp1 done) under a new
+            # epoch, with the visits it knows of; another UAV reports one of its own
+            await f.send(replace(f.assignment(2, ["wp2", "wp3"]),
+                                 known_visits=group_visits([("uav1", "wp1")])))
+            await f.send(WaypointVisited(uav_id="uav2", waypoint_id="wp3", mission_epoch=2,
+                                         stamp_ns=time.time_ns(), position_enu_m=(15.0, 25.0)))
             await eventually(lambda: agent.route.visited == ("wp2", "wp3"), 20.0, "route done")
             assert f.sim.stats.failsafe_count == 0
+            # its state carries every visit it knows of, for a leader restarted later
+            await eventually(lambda: any(
+                isinstance(s, UavState) and set(visit_pairs(s.known_visits)) ==
+                {("uav1", "wp1"), ("uav2", "wp3"), ("uav1", "wp2"), ("uav1", "wp3")}
+                for s in f.messages("state")), 2.0, "known visits published")
 
     run(body)

@@ -128,7 +128,7 @@ def test_hand_validation_and_schema_agree_on_mutated_documents(
 AGREEMENT_CASES: dict[str, Any] = {
     "valid": state_doc(),
     "integral float for int": state_doc(stamp_ns=5.0),
-    "version 1.0": state_doc(version=1.0),
+    "version 2.0": state_doc(version=2.0),
     "bool for int": state_doc(stamp_ns=True),
     "id with trailing newline": state_doc(uav_id="uav1\n"),
     "id with unicode letter": state_doc(uav_id="uäv"),

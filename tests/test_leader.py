@@ -31,6 +31,8 @@ from comms.messages import (
     PolytopeGeometry,
     UavState,
     WaypointVisited,
+    group_visits,
+    visit_pairs,
 )
 from planner.scenario import Scenario, scenario_from_dict
 
@@ -69,12 +71,14 @@ START = {v.id: v.start for v in SCENARIO.vehicles}
 
 def state(uav: str, *, epoch: int = 0, mode: AgentMode = AgentMode.IDLE,
           position: Sequence[float] | None = None, next_wp: str | None = None,
-          visited: Sequence[str] = ()) -> UavState:
+          visited: Sequence[str] = (), known: Mapping[str, Sequence[str]] | None = None
+          ) -> UavState:
     return UavState(
         uav_id=uav, stamp_ns=0, mission_epoch=epoch, mode=mode,
         position_enu_m=tuple(position if position is not None else START[uav]),
         velocity_enu_m_s=(0.0, 0.0), next_waypoint_index=0, next_waypoint_id=next_wp,
         visited_waypoint_ids=tuple(visited),
+        known_visits=group_visits((u, w) for u, ws in (known or {}).items() for w in ws),
     )
 
 
@@ -340,6 +344,102 @@ def test_failsafe_beyond_the_grace_is_a_loss() -> None:
     assert out.request is not None and set(out.request.uav_ids) == {"u2", "u3"}
 
 
+def fly_state(d: Driver, uav: str, mode: AgentMode = AgentMode.FLYING) -> UavState:
+    """`uav` at its start under the current epoch, heading for its next waypoint."""
+    route = d.core.routes.get(uav, ())
+    return state(uav, epoch=d.core.epoch, mode=mode, next_wp=route[0] if route else None)
+
+
+@pytest.mark.parametrize("fault", [AgentMode.FAILSAFE, AgentMode.STALLED])
+def test_a_uav_holding_for_a_fault_beyond_the_grace_is_lost_for_tasking(
+        fault: AgentMode) -> None:
+    d, out = started(LeaderSettings(failsafe_grace_s=2.0))
+    routes = routes_of(out.assignments)
+    victim = max(routes, key=lambda u: len(routes[u]))
+    done_wp = routes[victim][0]
+    d.core.on_visit(visit(victim, done_wp), d.now)
+    healthy = [u for u in UAVS if u != victim]
+    # The agent is alive and keeps publishing its state, in the fault mode.
+    for _ in range(19):
+        d.core.on_state(fly_state(d, victim, fault), d.now)
+        d.refresh(healthy, **{u: fly_state(d, u) for u in healthy})
+        assert d.tick().request is None, "lost before the grace passed"
+    d.core.on_state(fly_state(d, victim, fault), d.now)
+    d.refresh(healthy, **{u: fly_state(d, u) for u in healthy})
+    new = d.tick(0.2)
+    assert new.request is not None and set(new.request.uav_ids) == set(healthy)
+    second = [a for a in new.assignments if a.mission_epoch == 2]
+    assert {a.uav_id for a in second} == set(UAVS)
+    new_routes = routes_of(second)
+    assert set(new_routes) == set(healthy)
+    assert_partition(new_routes, [w for w in POS if w != done_wp])
+    held = [a for a in second if a.uav_id == victim]
+    assert len(held) == 1 and held[0].command is Command.HOLD and held[0].waypoints == ()
+    assert d.core.fleet == tuple(healthy) and d.core.dropped == {victim}
+    assert any(f"{victim} lost ({fault.value} for 2." in line for line in d.log)
+
+
+def test_a_fault_shorter_than_the_grace_changes_nothing() -> None:
+    d, _ = started(LeaderSettings(failsafe_grace_s=1.0))
+    for _ in range(3):
+        for _ in range(8):  # 0.8 s in failsafe, then flying again
+            d.core.on_state(fly_state(d, "u1", AgentMode.FAILSAFE), d.now)
+            d.refresh(["u2", "u3"])
+            assert d.tick().request is None
+        d.core.on_state(fly_state(d, "u1"), d.now)
+        d.refresh(["u2", "u3"])
+        assert d.tick().request is None
+    assert d.core.epoch == 1 and d.core.fleet == UAVS
+
+
+def lose_to_failsafe(d: Driver, victim: str, grace_s: float) -> None:
+    healthy = [u for u in UAVS if u != victim]
+    for _ in range(int(grace_s / 0.1) + 3):
+        d.core.on_state(fly_state(d, victim, AgentMode.FAILSAFE), d.now)
+        d.refresh(healthy, **{u: fly_state(d, u) for u in healthy})
+        d.tick()
+    assert victim not in d.core.fleet
+
+
+def test_a_recovered_uav_stands_by_until_the_next_reassignment() -> None:
+    d, _ = started(LeaderSettings(failsafe_grace_s=0.5, stale_after_s=1.0))
+    lose_to_failsafe(d, "u1", 0.5)
+    epoch = d.core.epoch
+    routes = dict(d.core.routes)
+    # Back: the agent took over again and holds (it was told to hold).
+    for _ in range(30):
+        d.core.on_state(state("u1", epoch=epoch, mode=AgentMode.HOLDING), d.now)
+        d.refresh(["u2", "u3"])
+        out = d.tick()
+        assert out.request is None, "its return alone must not reassign"
+    assert d.core.ready("u1", d.now) and d.core.epoch == epoch and d.core.routes == routes
+    assert d.core.fleet == ("u2", "u3")
+    republished = [a for a in d.published if a.uav_id == "u1" and a.mission_epoch == epoch]
+    assert republished and all(a.command is Command.HOLD for a in republished)
+    # u3 is lost: the next reassignment takes u1 in again.
+    d.core.on_token("u3", False, d.now)
+    d.core.on_state(state("u1", epoch=epoch, mode=AgentMode.HOLDING), d.now)
+    d.refresh(["u2"])
+    new = d.tick()
+    assert new.request is not None and set(new.request.uav_ids) == {"u1", "u2"}
+    assert set(routes_of(new.assignments)) == {"u1", "u2"}
+    assert_partition(routes_of(new.assignments), list(POS))
+    assert d.core.dropped == {"u3"}
+    assert any("u1 back from standby" in line for line in d.log)
+
+
+def test_a_recovered_uav_joins_at_once_when_nobody_else_is_left() -> None:
+    d, _ = started(LeaderSettings(failsafe_grace_s=0.5))
+    d.core.on_token("u2", False, d.now)
+    d.core.on_token("u3", False, d.now)
+    lose_to_failsafe(d, "u1", 0.5)
+    assert d.core.fleet == () and d.core.dropped == set(UAVS)
+    d.core.on_state(state("u1", epoch=d.core.epoch, mode=AgentMode.HOLDING), d.now)
+    back = d.tick()
+    assert back.request is not None and back.request.uav_ids == ("u1",)
+    assert sorted(routes_of(back.assignments)["u1"]) == sorted(POS)
+
+
 def test_a_loss_during_a_solve_discards_its_result_and_solves_again() -> None:
     d, _ = started()
     d.core.on_token("u1", False, d.now)
@@ -430,6 +530,75 @@ def test_restarted_leader_rebuilds_from_states() -> None:
                         d.now)
     d.tick()
     assert d.core.complete and d.core.mission_time_s() is None  # it did not see the start
+
+
+def test_restarted_leader_learns_the_visits_of_a_dead_uav_from_a_live_one() -> None:
+    """u3 visited w5 and died before the restart: only the others' known visits say so."""
+    d = Driver(LeaderSettings(rebuild_window_s=1.0))
+    known = {"u1": ("w1",), "u3": ("w5",), "u2": ("w3",)}
+    d.core.on_token("u1", True, d.now)
+    d.core.on_state(state("u1", epoch=3, mode=AgentMode.FLYING, visited=("w1",),
+                          known=known), d.now)
+    d.core.on_token("u2", True, d.now)
+    d.core.on_state(state("u2", epoch=3, mode=AgentMode.FLYING, visited=("w3",),
+                          known={"u2": ("w3",)}), d.now)
+    for _ in range(12):
+        d.refresh(["u1", "u2"])
+        d.tick()
+    out = [a for a in d.published if a.mission_epoch == 4]
+    assert d.core.visits["w5"].uav_id == "u3" and d.core.visits["w5"].mission_epoch is None
+    assert d.core.visits["w1"].mission_epoch == 3  # first hand: u1's own list
+    assert d.core.duplicate_visits == []
+    assert set(d.requests[0].waypoint_ids) == {"w2", "w4", "w6"}
+    assert_partition(routes_of(out), ["w2", "w4", "w6"])
+    # The assignments carry every visit known, by visitor.
+    assert {(u, w) for a in out for u, w in visit_pairs(a.known_visits)} == \
+        {("u1", "w1"), ("u2", "w3"), ("u3", "w5")}
+
+
+def test_assignments_carry_the_known_visits_and_their_resends_catch_up() -> None:
+    d, out = started()
+    assert all(a.known_visits == () for a in out.assignments)
+    routes = routes_of(out.assignments)
+    owner = next(u for u, r in routes.items() if r)
+    w = routes[owner][0]
+    d.core.on_visit(visit(owner, w), d.now)
+    d.refresh()
+    again = d.tick(1.1).assignments
+    assert again and {a.mission_epoch for a in again} == {1}
+    assert all(list(visit_pairs(a.known_visits)) == [(owner, w)] for a in again)
+
+
+def test_a_visit_known_second_hand_then_first_hand_is_one_visit() -> None:
+    d, out = started()
+    routes = routes_of(out.assignments)
+    owner = next(u for u, r in routes.items() if r)
+    other = next(u for u in UAVS if u != owner)
+    w = routes[owner][0]
+    d.core.on_state(state(other, epoch=1, mode=AgentMode.FLYING, known={owner: (w,)}), d.now)
+    d.core.on_visit(visit(owner, w), d.now)
+    d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
+    assert d.core.duplicate_visits == [] and d.core.visits[w].uav_id == owner
+    d.core.on_state(state(other, epoch=1, mode=AgentMode.FLYING, known={"stranger": (w,)}),
+                    d.now)
+    assert d.core.unknown_reports == 1
+
+
+def test_restarted_leader_puts_a_uav_in_failsafe_on_standby() -> None:
+    d = Driver(LeaderSettings(rebuild_window_s=1.0, failsafe_grace_s=0.5))
+    for u in UAVS:
+        d.core.on_token(u, True, d.now)
+    for _ in range(12):
+        for u in ("u1", "u2"):
+            d.core.on_state(state(u, epoch=2, mode=AgentMode.HOLDING), d.now)
+        d.core.on_state(state("u3", epoch=2, mode=AgentMode.FAILSAFE), d.now)
+        d.tick()
+    assert set(d.core.fleet) == {"u1", "u2"} and d.core.dropped == {"u3"}
+    assert_partition(d.core.routes, list(POS))
+    for _ in range(20):  # u3 recovers: it holds, its recovery alone reassigns nothing
+        d.core.on_state(state("u3", epoch=d.core.epoch, mode=AgentMode.HOLDING), d.now)
+        d.refresh(["u1", "u2"])
+        assert d.tick().request is None
 
 
 def test_restarted_leader_with_everything_visited_just_finishes() -> None:

@@ -23,6 +23,8 @@ import yaml
 from agent.swarm import LocalSwarm, SwarmOptions
 from agent.swarm_monitor import SwarmMonitor
 from comms.keys import KeyKind
+from comms.messages import AgentMode, Command
+from tests.agent_harness import RelayedSwarm
 from tests.test_leader import SMALL
 
 pytestmark = pytest.mark.integration
@@ -160,6 +162,104 @@ def test_the_leader_killed_and_restarted_completes_the_mission(tmp_path: Path) -
             assert any(any(r.values()) for r in later.values()), swarm.monitor.routes_by_epoch
             summary = swarm.leader_summary()
             assert summary is not None and summary["duplicate_visits"] == []
+
+    run(body)
+
+
+def longest_route(m: SwarmMonitor) -> tuple[str, tuple[str, ...]]:
+    routes = m.first_routes()
+    assert routes is not None
+    victim = max(routes, key=lambda u: len(routes[u]))
+    assert len(routes[victim]) >= 2, routes
+    return victim, routes[victim]
+
+
+def test_a_vehicle_whose_link_is_cut_holds_and_its_waypoints_are_flown_by_others(
+        tmp_path: Path) -> None:
+    """The victim's agent stays alive (and keeps publishing, in failsafe) while its
+    vehicle holds: beyond the leader's grace it is lost for tasking. Its link restored,
+    it takes over again but stands by: nobody's waypoints are given back to it."""
+    async def body() -> None:
+        async with RelayedSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
+                                log=lambda _: None) as swarm:
+            m = swarm.monitor
+            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
+            victim, route = longest_route(m)
+            await swarm.wait_for(lambda m: any(v[0].uav_id == victim for v in m.visits.values()),
+                                 60, f"a visit by {victim}")
+            swarm.relays[victim].cut()
+            t_cut = time.monotonic()
+            track = m.uavs[victim]
+            await swarm.wait_for(lambda m: track.state is not None
+                                 and track.state.mode is AgentMode.FAILSAFE, 10,
+                                 "the failsafe reported")
+            epoch_cut = m.epoch
+            await swarm.wait_for(
+                lambda m: any(e > epoch_cut and c.get(victim) is Command.HOLD
+                              for e, c in m.commands_by_epoch.items()), 15,
+                f"{victim} told to hold")
+            took = time.monotonic() - t_cut
+            hold_epoch = min(e for e, c in m.commands_by_epoch.items()
+                             if e > epoch_cut and c.get(victim) is Command.HOLD)
+            orphans = [w for w in route if w not in m.visits]
+            assert orphans, f"{victim} flew its whole route before the cut"
+            given = {w for r in m.routes_by_epoch[hold_epoch].values() for w in r}
+            assert set(orphans) <= given and victim not in m.routes_by_epoch[hold_epoch]
+            assert track.alive, "the agent itself is alive all along"
+            swarm.relays[victim].restore()
+            await swarm.wait_for(lambda m: track.state is not None
+                                 and track.state.mode is AgentMode.HOLDING
+                                 and track.state.mission_epoch >= hold_epoch, 15,
+                                 f"{victim} taken over again, holding")
+            code = await swarm.wait_leader(90)
+            report = await swarm.finish(offline=False, plot=False, leader_exit=code)
+            assert code == 0
+            assert_each_visited_once(m)
+            assert all(m.visits[w][0].uav_id != victim and m.visits[w][0].epoch >= hold_epoch
+                       for w in orphans)
+            # standby: no later epoch gave the victim anything to fly
+            assert all(victim not in r or not r[victim]
+                       for e, r in m.routes_by_epoch.items() if e >= hold_epoch)
+            assert report.vehicles[victim].failsafes == 1  # the vehicle's own hold
+            leader_log = swarm.leader.log_text() if swarm.leader else ""
+            assert f"{victim} lost (failsafe for" in leader_log
+            print(f"\n{victim}: told to hold {took:.1f} s (wall) after its link was cut")
+
+    run(body)
+
+
+def test_a_restarted_leader_learns_the_visits_of_an_agent_killed_before(
+        tmp_path: Path) -> None:
+    """The visit of a UAV that died is known to the restarted leader only through the
+    other agents (their states carry every visit they know of): it is not flown again."""
+    async def body() -> None:
+        async with LocalSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
+                              log=lambda _: None) as swarm:
+            m = swarm.monitor
+            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
+            victim, _ = longest_route(m)
+            await swarm.wait_for(lambda m: any(v[0].uav_id == victim for v in m.visits.values()),
+                                 60, f"a visit by {victim}")
+            swarm.kill_agent(victim, signal.SIGKILL)
+            first = swarm.leader
+            assert first is not None
+            swarm.kill_leader(signal.SIGKILL)
+            assert await first.wait(10) == -signal.SIGKILL
+            assert await swarm.agents[victim].wait(10) == -signal.SIGKILL
+            by_victim = [w for w, seen in m.visits.items() if seen[0].uav_id == victim]
+            assert by_victim
+            second = await swarm.start_leader()
+            code = await swarm.wait_leader(90)
+            await swarm.finish(offline=False, plot=False, leader_exit=code)
+            assert code == 0, second.log_text()
+            assert_each_visited_once(m)
+            summary = swarm.leader_summary()
+            assert summary is not None and summary["duplicate_visits"] == []
+            assert all(summary["visited"][w] == victim for w in by_victim)
+            assert "joined a mission in progress" in second.log_text()
+            # no epoch of the restarted leader gave any of the victim's visits to fly
+            later = [r for h in summary["epochs"] for r in h["routes"].values()]
+            assert not {w for r in later for w in r} & set(by_victim), summary["epochs"]
 
     run(body)
 
