@@ -32,6 +32,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "(default 60)")
     p.add_argument("--stale-after", type=float, default=3.0, metavar="S",
                    help="a UAV whose state is older than S seconds is lost (default 3)")
+    p.add_argument("--failsafe-grace", type=float, default=3.0, metavar="S",
+                   help="a UAV in failsafe or stalled for longer than S seconds loses its "
+                        "waypoints to the others and is told to hold (default 3)")
     p.add_argument("--rebuild-window", type=float, default=2.0, metavar="S",
                    help="joining a mission in progress, listen S seconds before reassigning "
                         "(default 2)")
@@ -48,6 +51,7 @@ def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
         return LeaderSettings(
             fleet_timeout_s=args.fleet_timeout,
             stale_after_s=args.stale_after,
+            failsafe_grace_s=args.failsafe_grace,
             rebuild_window_s=args.rebuild_window,
             final_command=Command.LAND if args.land else Command.HOLD,
         )

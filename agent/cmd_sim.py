@@ -29,7 +29,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def vehicle_specs(scenario: Scenario, base_port: int, altitude_2d: float) -> list[VehicleSpec]:
     """One :class:`replay.sim_main.VehicleSpec` per UAV, standing on the ground below its start."""
-    from agent.frames import enu_to_ned
+    from planner.frames import enu_to_ned
     from replay.sim_main import VehicleSpec
 
     specs = []

@@ -19,6 +19,8 @@ from __future__ import annotations
 
 import asyncio
 import logging
+import os
+import threading
 import time
 from collections.abc import Callable
 from concurrent.futures import ThreadPoolExecutor
@@ -38,6 +40,24 @@ _log = logging.getLogger(__name__)
 
 T = TypeVar("T")
 FloatArray = NDArray[np.float64]
+
+
+PLANNER_NICENESS = 10
+"""Niceness added to the planning thread. The setpoint loop must run on time whatever
+the solves do; when the CPU is short (several agents on one computer, or the recorder
+writing) the kernel now runs the loop's thread first and the solve a little later,
+which the step's budget and fallback chain are there to absorb."""
+
+
+def lower_thread_priority() -> None:
+    """Raise the calling thread's niceness by :data:`PLANNER_NICENESS` (Linux sets
+    niceness per thread; elsewhere, or if refused, the thread keeps its priority)."""
+    try:
+        tid = threading.get_native_id()
+        os.setpriority(os.PRIO_PROCESS, tid, os.getpriority(os.PRIO_PROCESS, tid)
+                       + PLANNER_NICENESS)
+    except (AttributeError, OSError) as exc:
+        _log.debug("planning thread keeps its priority: %s", exc)
 
 
 @dataclass(frozen=True, eq=False)
@@ -79,7 +99,8 @@ class PlanningWorker:
         self.uav_id = uav_id
         self.budget_wall_s = budget_wall_s
         self._executor = ThreadPoolExecutor(max_workers=1,
-                                            thread_name_prefix=f"skein-plan-{uav_id}")
+                                            thread_name_prefix=f"skein-plan-{uav_id}",
+                                            initializer=lower_thread_priority)
         self.world = WorldMap.of_scenario(scenario)
         settings = NavigatorSettings.of_scenario(scenario, uav_id, budget=budget_wall_s)
         self.navigator = Navigator(settings, self.world)

@@ -25,8 +25,8 @@ from dataclasses import dataclass
 import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
-from agent.frames import Vector3
 from agent.vehicle import SpeedLimits, limit_velocity
+from planner.frames import Vector3
 
 FloatArray = NDArray[np.float64]
 

@@ -56,7 +56,6 @@ from typing import Any
 import numpy as np
 
 from agent.agent_config import AgentConfig, AgentConfigError
-from agent.frames import Vector3
 from agent.obstacles import ObstacleMessageError, geometry_of, polytope_of
 from agent.peers import PeerTable
 from agent.planning_worker import PlanJob, PlanningWorker, PlanOutcome
@@ -79,6 +78,7 @@ from comms.messages import (
     WaypointVisited,
 )
 from comms.session import CommsError, Received, SwarmSession
+from planner.frames import Vector3
 from planner.geometry import Polytope
 from planner.horizon import PlanStatus as StepStatus
 from planner.mission import SolveEvent

@@ -10,7 +10,7 @@
         await vehicle.land()
 
 Everything the caller sees is in the planner's ENU frame (x east, y north,
-z up); `agent.frames` converts to and from MAVLink's NED. Nothing non-finite
+z up); `planner.frames` converts to and from MAVLink's NED. Nothing non-finite
 or beyond `SpeedLimits` reaches the autopilot: a setpoint with NaN or infinity
 is refused (and the last valid one stays in force, MAVSDK re-sends it at 20 Hz,
 so the caller should brake or hold), an over-limit one is scaled down; both are
@@ -41,7 +41,7 @@ from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
-from agent.frames import Vector3, enu_to_ned, ned_to_enu, yaw_enu_to_ned
+from planner.frames import Vector3, enu_to_ned, ned_to_enu, yaw_enu_to_ned
 
 _log = logging.getLogger(__name__)
 _mavsdk_log = logging.getLogger("mavsdk")

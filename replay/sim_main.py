@@ -7,7 +7,7 @@ agents. One thread serves every vehicle: it sleeps in `select` until a socket is
 readable or a telemetry message is due.
 
 Specs are plain data so that this module knows nothing of scenarios: the caller
-converts a scenario's ENU start positions with `agent.frames.enu_to_ned`.
+converts a scenario's ENU start positions with `planner.frames.enu_to_ned`.
 """
 
 from __future__ import annotations

@@ -333,3 +333,20 @@ def test_watchdog_health_needs_a_ticking_control_loop_and_a_planner_that_returns
             agent.worker.close()
 
     asyncio.run(body())
+
+
+def test_planning_thread_runs_at_a_lower_priority_than_the_loop() -> None:
+    import os
+    import threading
+    from concurrent.futures import ThreadPoolExecutor
+
+    from agent.planning_worker import PLANNER_NICENESS, lower_thread_priority
+
+    def niceness() -> int:
+        return os.getpriority(os.PRIO_PROCESS, threading.get_native_id())
+
+    before = niceness()
+    with ThreadPoolExecutor(max_workers=1, initializer=lower_thread_priority) as ex:
+        inside = ex.submit(niceness).result()
+    assert inside == min(19, before + PLANNER_NICENESS)
+    assert niceness() == before  # the calling thread is untouched

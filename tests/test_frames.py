@@ -8,7 +8,7 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from agent.frames import FrameError, enu_to_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu
+from planner.frames import FrameError, enu_to_ned, ned_to_enu, yaw_enu_to_ned, yaw_ned_to_enu
 
 finite = st.floats(-1e6, 1e6, allow_nan=False, allow_infinity=False)
 

@@ -718,3 +718,18 @@ def test_reported_obstacles_join_the_assignment_obstacles() -> None:
     routes, error = solve_request(SCENARIO, request, {"cover": cover})
     assert error is not None
     assert_partition(routes, ["w1", "w3"])
+
+
+def test_leader_command_line_sets_the_failsafe_grace_and_rejects_a_bad_one() -> None:
+    import argparse
+
+    from agent.cmd_leader import add_arguments, settings_from_args
+    from planner.fields import ScenarioError
+
+    p = argparse.ArgumentParser()
+    add_arguments(p)
+    s = settings_from_args(p.parse_args(["x.yaml", "--failsafe-grace", "7.5"]))
+    assert s.failsafe_grace_s == 7.5
+    assert settings_from_args(p.parse_args(["x.yaml"])).failsafe_grace_s == 3.0
+    with pytest.raises(ScenarioError, match="failsafe_grace_s"):
+        settings_from_args(p.parse_args(["x.yaml", "--failsafe-grace", "-1"]))

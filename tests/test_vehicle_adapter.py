@@ -9,7 +9,6 @@ import threading
 
 import pytest
 
-from agent.frames import ned_to_enu
 from agent.vehicle import (
     MavsdkVehicle,
     SetpointOutcome,
@@ -17,6 +16,7 @@ from agent.vehicle import (
     VehicleConnectionError,
     limit_velocity,
 )
+from planner.frames import ned_to_enu
 from replay.clock import RealTimeClock
 from replay.mavlink_vehicle import MavlinkVehicle
 from replay.sim_main import VehicleRunner, VehicleSpec, start_vehicles

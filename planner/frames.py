@@ -17,14 +17,19 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 
+import numpy as np
+from numpy.typing import NDArray
+
 Vector3 = tuple[float, float, float]
+VectorIn = Sequence[float] | NDArray[np.float64]
+"""A vector to convert: any sequence of floats, or a 1-D float array."""
 
 
 class FrameError(ValueError):
     """A vector given for conversion has the wrong length."""
 
 
-def _as3(vector: Sequence[float], name: str) -> Vector3:
+def _as3(vector: VectorIn, name: str) -> Vector3:
     if len(vector) == 3:
         return (float(vector[0]), float(vector[1]), float(vector[2]))
     if len(vector) == 2:
@@ -37,12 +42,12 @@ def _swap(v: Vector3) -> Vector3:
     return (v[1], v[0], 0.0 - v[2])
 
 
-def enu_to_ned(vector_enu: Sequence[float]) -> Vector3:
+def enu_to_ned(vector_enu: VectorIn) -> Vector3:
     """A position (m) or velocity (m/s) from ENU to NED."""
     return _swap(_as3(vector_enu, "vector_enu"))
 
 
-def ned_to_enu(vector_ned: Sequence[float]) -> Vector3:
+def ned_to_enu(vector_ned: VectorIn) -> Vector3:
     """A position (m) or velocity (m/s) from NED to ENU (always 3 components)."""
     if len(vector_ned) != 3:
         raise FrameError(f"vector_ned must have 3 components, got {len(vector_ned)}")
