@@ -23,7 +23,7 @@ import pytest
 
 import replay.resim as resim
 import replay.resim_flight as resim_flight
-from replay.golden import golden_path
+from replay.golden import GOLDEN_SCENARIOS, golden_path
 from replay.reader import RecordedMessage, Recording
 from replay.recorder import RECORDING_METADATA_NAME, Recorder
 from replay.solve_log import TOPIC_ASSIGNMENT, TOPIC_SOLVE, TOPIC_STATE
@@ -243,16 +243,18 @@ def test_the_autopilot_model_flies_an_offline_recording_within_metres(
                                               abs=1.0)
 
 
-def test_the_golden_recording_is_reflown_exactly() -> None:
+@pytest.mark.parametrize("name", GOLDEN_SCENARIOS)
+def test_the_golden_recordings_are_reflown_exactly(name: str) -> None:
     t0 = time.perf_counter()
-    report = resim.refly_file(golden_path("paper-2d"))
+    report = resim.refly_file(golden_path(name))
     wall = time.perf_counter() - t0
     assert report.ok, resim.report_lines(report)
-    assert len(report.uavs) == 4 and all(u.max_deviation_m == 0.0 for u in report.uavs)
-    recorded = {w: t for u in resim.read_mission(golden_path("paper-2d")).uavs.values()
-                for w, t in u.visits.items()}
-    assert {w: t for u in report.uavs for w, t in u.flown.visits.items()} == recorded
-    print(f"\ngolden paper-2d re-flown: {report.flown_s:.0f} s of flight in {wall:.1f} s "
+    mission = resim.read_mission(golden_path(name))
+    assert len(report.uavs) == len(mission.uavs)
+    assert all(u.max_deviation_m == 0.0 for u in report.uavs)
+    recorded = {w: t for u in mission.uavs.values() for w, t in u.visits.items()}
+    assert recorded and {w: t for u in report.uavs for w, t in u.flown.visits.items()} == recorded
+    print(f"\ngolden {name} re-flown: {report.flown_s:.0f} s of flight in {wall:.1f} s "
           f"({report.flown_s / wall:.1f}x real time)")
 
 
