@@ -66,7 +66,7 @@ def test_terrain_boxes_are_ground_and_the_flag_survives_enlarging_and_round_trip
 
 
 def test_line_of_sight_without_terrain_pairs_no_ground_box() -> None:
-    with_terrain = hill_inputs(7)[-1]  # at the foot of the hill
+    with_terrain = hill_inputs(7, line_of_sight_terrain=True)[-1]  # at the foot of the hill
     without = dataclasses.replace(
         with_terrain,
         options=dataclasses.replace(with_terrain.options, line_of_sight_terrain=False))
@@ -129,7 +129,7 @@ def test_pieces_clear_matches_a_box_in_the_way() -> None:
 def test_3d_candidates_include_one_the_warm_start_can_see() -> None:
     """Along the approach to the hill some point is in sight of the shifted plan's end;
     one of them is a candidate, so the warm start always has a cost point to aim at."""
-    for inp in hill_inputs(5)[1:]:
+    for inp in hill_inputs(5, line_of_sight_terrain=True)[1:]:
         ref = shifted_plan(inp)
         assert ref is not None
         model = build_step_model(inp)
