@@ -14,6 +14,9 @@ binary ``g_jk`` per waypoint ``j`` and step ``k``:
 - at the last waypoint the vehicle stays within ``ε`` once there and is at rest at
   step ``N`` (as the step's final-waypoint form);
 - objective: the arrival time ``Σ_k k Δt g_Wk`` plus ``ρ Σ|a|₁`` and ``α Σ (z_k - z_ref)``.
+
+``ε`` is the step's planning tolerance (``StepOptions.planning_tolerance``: the
+waypoint tolerance less the margin kept for tracking errors), as in the step model.
 """
 
 from __future__ import annotations
@@ -158,7 +161,9 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
     v0 = route.velocity
     wps = route.waypoints
     n_w = wps.shape[0]
-    eps = o.waypoint_tolerance
+    # The receding-horizon step's own reach tolerance (ε less the tracking margin), so
+    # that the reference is held to the same waypoints as the plans it is compared with.
+    eps = o.planning_tolerance(lim.a_max)
     floor = route.floor_z if d == 3 else None
     empty = np.zeros((n + 1, d))
     reach = reach_boxes(p0, v0, lim, h, n, floor if floor is not None and p0[2] >= floor
