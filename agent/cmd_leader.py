@@ -35,6 +35,8 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--failsafe-grace", type=float, default=3.0, metavar="S",
                    help="a UAV in failsafe or stalled for longer than S seconds loses its "
                         "waypoints to the others and is told to hold (default 3)")
+    p.add_argument("--stall-grace", type=float, default=15.0, metavar="S",
+                   help="the same for a UAV whose planning stalls (default 15)")
     p.add_argument("--rebuild-window", type=float, default=2.0, metavar="S",
                    help="joining a mission in progress, listen S seconds before reassigning "
                         "(default 2)")
@@ -52,6 +54,7 @@ def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
             fleet_timeout_s=args.fleet_timeout,
             stale_after_s=args.stale_after,
             failsafe_grace_s=args.failsafe_grace,
+            stall_grace_s=args.stall_grace,
             rebuild_window_s=args.rebuild_window,
             final_command=Command.LAND if args.land else Command.HOLD,
         )

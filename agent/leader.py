@@ -16,8 +16,9 @@ Decisions:
 
 - Fleet: a UAV is *present* while its liveliness token is alive, its latest state is
   younger than `stale_after_s`, and it has not reported a fault mode (`FAULT_MODES`:
-  failsafe, i.e. its autopilot link lost or the autopilot out of offboard; stalled, i.e.
-  holding because planning misses its budget) for longer than `failsafe_grace_s`. Such
+  failsafe, i.e. its autopilot link lost or the autopilot out of offboard, for longer
+  than `failsafe_grace_s`; stalled, i.e. holding because planning misses its budget, for
+  longer than `stall_grace_s`). Such
   an agent is alive but its vehicle holds: for tasking it is lost. It is *ready* to be
   given waypoints when present and in a flying-capable mode (`READY_MODES`).
 - Start: the first assignment is made when every scenario UAV is ready, or after
@@ -69,7 +70,7 @@ READY_MODES = frozenset(
     {AgentMode.IDLE, AgentMode.TAKING_OFF, AgentMode.FLYING, AgentMode.HOLDING}
 )
 #: Modes in which an agent is alive but its vehicle holds for a fault (with what each
-#: means): beyond `LeaderSettings.failsafe_grace_s` the UAV is lost for tasking.
+#: means): beyond its grace (`LeaderSettings.grace_s`) the UAV is lost for tasking.
 FAULT_DETAIL = {AgentMode.FAILSAFE: "autopilot link lost or out of offboard",
                 AgentMode.STALLED: "planning misses its budget"}
 FAULT_MODES = frozenset(FAULT_DETAIL)
@@ -93,6 +94,12 @@ class LeaderSettings:
     """A UAV reporting a fault mode (`FAULT_MODES`) for longer than this is lost for
     tasking (>= 0): long enough for a short link drop or a few slow solves to pass
     unnoticed (the agent takes over again by itself), short against a mission."""
+    stall_grace_s: float = 15.0
+    """The same for a UAV whose planning stalled (>= 0). A stall is usually a spell of
+    short CPU (steps late by tens of ms): the agent holds and takes over by itself within
+    seconds. Reassigning the whole fleet at each of those would make every agent start
+    cold at once, which makes more steps late; only a stall that lasts costs it its
+    waypoints."""
     rebuild_window_s: float = 2.0
     """How long a leader joining a mission in progress listens before reassigning (>= 0)."""
     republish_period_s: float = 1.0
@@ -109,7 +116,8 @@ class LeaderSettings:
     def __post_init__(self) -> None:
         positive = ("fleet_timeout_s", "stale_after_s", "republish_period_s",
                     "obstacle_republish_period_s")
-        non_negative = ("failsafe_grace_s", "rebuild_window_s", "finish_timeout_s")
+        non_negative = ("failsafe_grace_s", "stall_grace_s", "rebuild_window_s",
+                        "finish_timeout_s")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -120,6 +128,10 @@ class LeaderSettings:
                 raise LeaderSettingsError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.final_command is Command.FLY:
             raise LeaderSettingsError("final_command must be hold or land, not fly")
+
+    def grace_s(self, mode: AgentMode) -> float:
+        """How long a UAV may report the fault ``mode`` before it is lost for tasking."""
+        return self.stall_grace_s if mode is AgentMode.STALLED else self.failsafe_grace_s
 
 
 class Phase(StrEnum):
@@ -351,7 +363,7 @@ class LeaderCore:
         if age > self.settings.stale_after_s:
             return f"state stale for {age:.1f} s"
         if view.fault_since is not None and \
-                now - view.fault_since > self.settings.failsafe_grace_s:
+                now - view.fault_since > self.settings.grace_s(view.state.mode):
             mode = view.state.mode
             return f"{mode.value} for {now - view.fault_since:.1f} s: {FAULT_DETAIL[mode]}"
         return None
@@ -387,8 +399,8 @@ class LeaderCore:
         """A UAV whose fault outlasted the grace stands by when it recovers, also one that
         this leader never assigned (restarted, it did not see the UAV's route)."""
         for u, view in self.views.items():
-            if view.fault_since is not None and \
-                    now - view.fault_since > self.settings.failsafe_grace_s:
+            if view.fault_since is not None and view.state is not None and \
+                    now - view.fault_since > self.settings.grace_s(view.state.mode):
                 self.dropped.add(u)
 
     def _tick_waiting(self, now: float, stamp_ns: int, out: Outbox) -> None:

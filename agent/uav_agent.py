@@ -275,6 +275,11 @@ class UavAgent:
         self.worker = PlanningWorker(self.scenario, self.uav_id, self.budget_wall_s,
                                      on_solve=self._record_solve if self._recorder else None)
         try:
+            # The cost maps first: the leader only counts an agent announced once it can
+            # plan in time (over terrain they take seconds to build).
+            t_maps = time.perf_counter()
+            await self.worker.run(self.worker.world.prepare)
+            _log.info("%s: cost maps ready in %.1f s", self.uav_id, time.perf_counter() - t_maps)
             with SwarmSession.open(self.config.zenoh, self.config.swarm) as session:
                 self.session = session
                 session.announce_uav(self.uav_id)

@@ -120,6 +120,12 @@ class WorldMap:
             self._dist = dist[:, : len(self._ids)]
         return self._maps, self._dist
 
+    def prepare(self) -> None:
+        """Build the visibility graph, every waypoint's cost map and the waypoint
+        distances now (over terrain this takes seconds, which a first planning step
+        could not spare)."""
+        self._derived()
+
     def cost_map(self, waypoint_id: str) -> CostMapData:
         """The cost map of a waypoint for the obstacles known now (§4.5.1)."""
         return self._derived()[0][waypoint_id]

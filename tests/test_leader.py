@@ -353,7 +353,7 @@ def fly_state(d: Driver, uav: str, mode: AgentMode = AgentMode.FLYING) -> UavSta
 @pytest.mark.parametrize("fault", [AgentMode.FAILSAFE, AgentMode.STALLED])
 def test_a_uav_holding_for_a_fault_beyond_the_grace_is_lost_for_tasking(
         fault: AgentMode) -> None:
-    d, out = started(LeaderSettings(failsafe_grace_s=2.0))
+    d, out = started(LeaderSettings(failsafe_grace_s=2.0, stall_grace_s=2.0))
     routes = routes_of(out.assignments)
     victim = max(routes, key=lambda u: len(routes[u]))
     done_wp = routes[victim][0]
@@ -390,6 +390,26 @@ def test_a_fault_shorter_than_the_grace_changes_nothing() -> None:
         d.refresh(["u2", "u3"])
         assert d.tick().request is None
     assert d.core.epoch == 1 and d.core.fleet == UAVS
+
+
+def test_a_stall_has_its_own_longer_grace() -> None:
+    settings = LeaderSettings(failsafe_grace_s=1.0, stall_grace_s=3.0)
+    assert settings.grace_s(AgentMode.STALLED) == 3.0
+    assert settings.grace_s(AgentMode.FAILSAFE) == 1.0
+    assert LeaderSettings().stall_grace_s > LeaderSettings().failsafe_grace_s
+    d, _ = started(settings)
+    for _ in range(25):  # 2.5 s stalled: past the failsafe grace, within the stall grace
+        d.core.on_state(fly_state(d, "u1", AgentMode.STALLED), d.now)
+        d.refresh(["u2", "u3"])
+        assert d.tick().request is None
+    assert d.core.fleet == UAVS
+    for _ in range(8):
+        d.core.on_state(fly_state(d, "u1", AgentMode.STALLED), d.now)
+        d.refresh(["u2", "u3"])
+        d.tick()
+    assert "u1" not in d.core.fleet
+    with pytest.raises(LeaderSettingsError, match="stall_grace_s"):
+        LeaderSettings(stall_grace_s=-1.0)
 
 
 def lose_to_failsafe(d: Driver, victim: str, grace_s: float) -> None:
@@ -728,8 +748,9 @@ def test_leader_command_line_sets_the_failsafe_grace_and_rejects_a_bad_one() -> 
 
     p = argparse.ArgumentParser()
     add_arguments(p)
-    s = settings_from_args(p.parse_args(["x.yaml", "--failsafe-grace", "7.5"]))
-    assert s.failsafe_grace_s == 7.5
+    s = settings_from_args(p.parse_args(["x.yaml", "--failsafe-grace", "7.5",
+                                         "--stall-grace", "20"]))
+    assert s.failsafe_grace_s == 7.5 and s.stall_grace_s == 20.0
     assert settings_from_args(p.parse_args(["x.yaml"])).failsafe_grace_s == 3.0
     with pytest.raises(ScenarioError, match="failsafe_grace_s"):
         settings_from_args(p.parse_args(["x.yaml", "--failsafe-grace", "-1"]))
