@@ -3,11 +3,14 @@ the inter-UAV separation constraints against the others' planned horizons).
 
 Each peer's latest :class:`PlannedHorizon` is resampled onto this agent's step time
 grid with :func:`planner.navigator.resample_plan` (the offline mission does the
-same with the plans of the step before). A peer whose plan no longer covers the
-grid (it holds, has stopped planning, or plans with another step) but whose state
-is fresh is taken to stay where its state puts it, as the offline mission keeps a
-holding UAV's plan at its position. A peer heard of neither way for `stale_s` is
-forgotten.
+same with the plans of the step before). A peer whose fresh state says it no longer
+flies its plan is taken to stay where its state puts it, as the offline mission
+keeps a holding UAV's plan at its position: its plan no longer covers the grid (it
+holds, has stopped planning, or plans with another step), or a state newer than the
+plan reports a mode other than flying (a stalled planner or a failsafe holds the
+vehicle: its last plan would put it metres ahead of where it stopped), or puts it
+more than `OFF_PLAN_M` from where its plan said it would be. A peer heard of neither
+way for `stale_s` is forgotten.
 
 Times are Unix seconds (the messages' `stamp_ns`), the one clock shared by the
 processes of a swarm; a plan's `dt_s` is in the same (wall) seconds.
@@ -19,12 +22,16 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from comms.messages import PlannedHorizon, UavState
+from comms.messages import AgentMode, PlannedHorizon, UavState
 from planner.horizon import OtherPlan
 from planner.navigator import resample_plan
 
 DT_TOLERANCE = 1e-6
 """Relative difference of two plans' `dt_s` still taken as the same step."""
+
+OFF_PLAN_M = 3.0
+"""A peer whose state is farther than this from its plan (∞-norm) [m] no longer flies
+it: beyond the tracking error of a vehicle that does."""
 
 
 @dataclass
@@ -89,6 +96,8 @@ class PeerTable:
             if plan is not None and abs(plan.dt_s - dt_s) <= DT_TOLERANCE * dt_s:
                 rows = resample_plan(np.array(plan.positions_enu_m), plan.stamp_ns * 1e-9,
                                      dt_s, t0_s, steps)
+            if rows is not None and plan is not None and self._off_plan(peer, plan, now_s):
+                rows = None
             if (rows is None or rows.shape[0] < 2) and peer.state is not None \
                     and peer.state_rx_s >= now_s - self.stale_s:
                 here = np.asarray(peer.state.position_enu_m, dtype=np.float64)
@@ -96,6 +105,21 @@ class PeerTable:
             if rows is not None and rows.shape[0] >= 2:
                 out.append(OtherPlan(uav, rows))
         return out
+
+    def _off_plan(self, peer: _Peer, plan: PlannedHorizon, now_s: float) -> bool:
+        """The peer's fresh state, newer than ``plan``, says it does not fly it."""
+        state = peer.state
+        if state is None or peer.state_rx_s < now_s - self.stale_s \
+                or state.stamp_ns <= plan.stamp_ns:
+            return False
+        if state.mode is not AgentMode.FLYING:
+            return True
+        expected = resample_plan(np.array(plan.positions_enu_m), plan.stamp_ns * 1e-9,
+                                 plan.dt_s, state.stamp_ns * 1e-9, 0)
+        if expected.shape[0] == 0:
+            return False
+        here = np.asarray(state.position_enu_m, dtype=np.float64)
+        return bool(np.max(np.abs(expected[0] - here)) > OFF_PLAN_M)
 
 
 __all__ = ["PeerTable"]

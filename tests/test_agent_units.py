@@ -231,9 +231,9 @@ def _plan(uav: str, t0_s: float, dt_s: float, positions) -> PlannedHorizon:
         status=PlanStatus.OPTIMAL)
 
 
-def _state(uav: str, t_s: float, p) -> UavState:
+def _state(uav: str, t_s: float, p, mode: AgentMode = AgentMode.HOLDING) -> UavState:
     return UavState(uav_id=uav, stamp_ns=round(t_s * 1e9), mission_epoch=1,
-                    mode=AgentMode.HOLDING, position_enu_m=p, velocity_enu_m_s=(0.0,) * len(p),
+                    mode=mode, position_enu_m=p, velocity_enu_m_s=(0.0,) * len(p),
                     next_waypoint_index=0, next_waypoint_id=None, visited_waypoint_ids=())
 
 
@@ -262,6 +262,28 @@ def test_a_peer_without_a_current_plan_stays_where_its_state_is() -> None:
     assert table.other_plans(105.0, 0.5, 3, now_s=109.0) == []  # all stale now
     assert len(table) == 0
     assert not table.add_state(_state("uav4", 1.0, (0.0, 0.0, 1.0)), rx_s=1.0)  # 3D in 2D
+
+
+@pytest.mark.parametrize("mode", [AgentMode.STALLED, AgentMode.FAILSAFE, AgentMode.HOLDING])
+def test_a_peer_that_stopped_flying_its_plan_stays_where_its_state_is(mode: AgentMode) -> None:
+    """Its last plan still covers the grid, but a newer state says it holds: trust the state."""
+    table = PeerTable("uav1", 2, stale_s=3.0)
+    line = [(k * 4.0, 0.0) for k in range(11)]
+    table.add_plan(_plan("uav2", 100.0, 1.0, line), rx_s=100.0)
+    table.add_state(_state("uav2", 101.5, (4.0, 0.0), AgentMode.FLYING), rx_s=101.5)
+    (flying,) = table.other_plans(102.0, 1.0, 4, now_s=102.0)
+    assert flying.positions[0] == pytest.approx([8.0, 0.0])  # on its plan: the plan counts
+    table.add_state(_state("uav2", 102.5, (5.0, 0.0), mode), rx_s=102.5)
+    (held,) = table.other_plans(103.0, 1.0, 4, now_s=103.0)
+    assert held.positions == pytest.approx(np.array([[5.0, 0.0]] * 5))
+
+
+def test_a_flying_peer_far_off_its_plan_stays_where_its_state_is() -> None:
+    table = PeerTable("uav1", 2, stale_s=3.0)
+    table.add_plan(_plan("uav2", 100.0, 1.0, [(k * 4.0, 0.0) for k in range(11)]), rx_s=100.0)
+    table.add_state(_state("uav2", 102.0, (2.0, 0.0), AgentMode.FLYING), rx_s=102.0)
+    (other,) = table.other_plans(102.0, 1.0, 3, now_s=102.0)  # 6 m behind its plan
+    assert other.positions == pytest.approx(np.array([[2.0, 0.0]] * 4))
 
 
 # ---- obstacles ---------------------------------------------------------------------
