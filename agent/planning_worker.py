@@ -23,7 +23,8 @@ import os
 import threading
 import time
 from collections.abc import Callable
-from concurrent.futures import ThreadPoolExecutor
+from concurrent.futures import Future, ThreadPoolExecutor
+from concurrent.futures import wait as futures_wait
 from dataclasses import dataclass, replace
 from typing import Any, TypeVar
 
@@ -95,7 +96,8 @@ class PlanningWorker:
     def __init__(self, scenario: Scenario, uav_id: str, budget_wall_s: float, *,
                  on_solve: Callable[[SolveEvent, int], None] | None = None) -> None:
         """`on_solve(event, stamp_ns)` is called in the worker thread after every solve
-        (a recorder); its errors are logged and counted, never raised."""
+        (a recorder), queued behind the step so that the step's result does not wait
+        for it; its errors are logged and counted, never raised."""
         self.uav_id = uav_id
         self.budget_wall_s = budget_wall_s
         self._executor = ThreadPoolExecutor(max_workers=1,
@@ -105,6 +107,7 @@ class PlanningWorker:
         settings = NavigatorSettings.of_scenario(scenario, uav_id, budget=budget_wall_s)
         self.navigator = Navigator(settings, self.world)
         self._on_solve = on_solve
+        self._records: set[Future[None]] = set()
         self.record_errors = 0
         self._busy_since: float | None = None
         self._closed = False
@@ -136,10 +139,16 @@ class PlanningWorker:
             self._busy_since = None
 
     def close(self) -> None:
-        """Drop queued jobs; a running one finishes on its own (threads cannot be stopped)."""
+        """Stop taking steps: a queued step fails at once, a running one finishes on its
+        own (threads cannot be stopped); recordings already queued are still written."""
         if not self._closed:
             self._closed = True
-            self._executor.shutdown(wait=False, cancel_futures=True)
+            self._executor.shutdown(wait=False, cancel_futures=False)
+
+    def flush_records(self, timeout_s: float) -> bool:
+        """Wait up to ``timeout_s`` for the queued recordings; True when all are written."""
+        _, pending = futures_wait(list(self._records), timeout=timeout_s)
+        return not pending
 
     # ---- in the thread -----------------------------------------------------------------
 
@@ -158,6 +167,8 @@ class PlanningWorker:
         nav.set_route(route)
 
     def _plan(self, job: PlanJob) -> PlanOutcome:
+        if self._closed:
+            raise RuntimeError("the planning worker is closed")
         t_start = time.perf_counter()
         if job.new_obstacles:
             self.world.add_obstacles(list(job.new_obstacles))
@@ -171,15 +182,28 @@ class PlanningWorker:
         result = plan_step(inp, time.perf_counter)
         self.navigator.accept(inp, result)
         solve_s = time.perf_counter() - t_start
-        if self._on_solve is not None:
+        if self._on_solve is not None and not self._closed:
+            # Queued behind this step in the same thread, so the step's result reaches
+            # the loop without waiting for the recorder (tens of ms over terrain).
             event = SolveEvent(self.uav_id, job.step, job.t_s, inp, result, self.world.version)
             try:
-                self._on_solve(event, job.stamp_ns)
-            except (OSError, RuntimeError, ValueError, TypeError) as exc:
-                self.record_errors += 1
-                if self.record_errors == 1:
-                    _log.error("recording a solve failed (flight goes on): %r", exc)
+                pending = self._executor.submit(self._record, event, job.stamp_ns)
+            except RuntimeError:  # shut down meanwhile: record it here
+                self._record(event, job.stamp_ns)
+            else:
+                self._records.add(pending)
+                pending.add_done_callback(self._records.discard)
         return PlanOutcome(job, inp, result, solve_s, self.world.version)
+
+    def _record(self, event: SolveEvent, stamp_ns: int) -> None:
+        if self._on_solve is None:
+            return
+        try:
+            self._on_solve(event, stamp_ns)
+        except (OSError, RuntimeError, ValueError, TypeError) as exc:
+            self.record_errors += 1
+            if self.record_errors == 1:
+                _log.error("recording a solve failed (flight goes on): %r", exc)
 
 
 __all__ = ["PlanJob", "PlanOutcome", "PlanningWorker"]

@@ -102,6 +102,8 @@ WORKER_HANG_S = 10.0
 CONTROL_HANG_S = 2.0
 """No control tick for this long [s, wall] stops the watchdog."""
 SOLVE_TIMES_KEPT = 100_000
+RECORD_FLUSH_S = 2.0
+"""At exit, how long to wait for the solves still queued for the recorder [s]."""
 
 
 class _StopRequested(Exception):
@@ -295,6 +297,8 @@ class UavAgent:
                         await self._shut_down()
         finally:
             self.worker.close()
+            if not self.worker.flush_records(RECORD_FLUSH_S):
+                _log.warning("%s: solves still being recorded at exit", self.uav_id)
             if self._recorder is not None:
                 self._record(self._recorder.close)
             self.notifier.close()

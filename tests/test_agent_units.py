@@ -372,3 +372,37 @@ def test_planning_thread_runs_at_a_lower_priority_than_the_loop() -> None:
         inside = ex.submit(niceness).result()
     assert inside == min(19, before + PLANNER_NICENESS)
     assert niceness() == before  # the calling thread is untouched
+
+
+def test_a_step_returns_before_its_recording_and_close_still_writes_it() -> None:
+    """The recorder runs queued behind the step: the step's result must not wait for it
+    (the recorder below blocks until the result has arrived), and close() keeps it."""
+    import asyncio
+    import threading
+    from pathlib import Path
+
+    from agent.planning_worker import PlanJob, PlanningWorker
+    from planner.scenario import load_scenario
+
+    scenario = load_scenario(Path(__file__).resolve().parents[1] / "examples" / "paper-2d.yaml")
+    released = threading.Event()
+    recorded: list[int] = []
+
+    def on_solve(event, stamp_ns: int) -> None:
+        assert released.wait(10.0), "the step's result never reached the loop"
+        recorded.append(event.step)
+
+    worker = PlanningWorker(scenario, "uav1", 0.5, on_solve=on_solve)
+    route = tuple(w.id for w in scenario.waypoints[:2])
+    job = PlanJob(step=7, t_s=0.0, position=np.array(scenario.vehicles[0].start, dtype=float),
+                  velocity=np.zeros(2), route=route)
+
+    async def main() -> None:
+        outcome = await asyncio.wait_for(worker.submit(job), 10.0)
+        assert outcome.result.setpoint is not None and recorded == []
+        worker.close()
+        released.set()
+        assert worker.flush_records(10.0)
+
+    asyncio.run(main())
+    assert recorded == [7]
