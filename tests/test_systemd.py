@@ -17,6 +17,13 @@ PREFIX = "/opt/skein"
 ANALYZE = shutil.which("systemd-analyze")
 ZENOHD = "/usr/bin/zenohd"
 
+needs_systemd_analyze = pytest.mark.skipif(
+    ANALYZE is None,
+    reason="systemd-analyze is not on PATH: it is part of systemd (not installable from "
+           "PyPI), absent in containers without systemd; the units' contents are still "
+           "checked by the parsing tests in this file, and `verify` runs wherever systemd "
+           "is installed")
+
 
 def _unit(name: str) -> configparser.ConfigParser:
     parser = configparser.ConfigParser(strict=False, interpolation=None,
@@ -44,7 +51,7 @@ def _stage(tmp_path: Path) -> Path:
     return staged
 
 
-@pytest.mark.skipif(ANALYZE is None, reason="systemd-analyze is not installed on this machine")
+@needs_systemd_analyze
 def test_units_pass_systemd_analyze_verify(tmp_path) -> None:
     staged = _stage(tmp_path)
     assert (REPO / ".venv" / "bin" / "skein").exists(), "ExecStart must exist for verify"
@@ -58,9 +65,9 @@ def test_units_pass_systemd_analyze_verify(tmp_path) -> None:
     assert ours == [], "\n".join(ours)  # warnings too: an unknown key is only a warning
 
 
+@needs_systemd_analyze
 def test_verify_would_catch_a_mistake(tmp_path) -> None:
-    if ANALYZE is None:
-        pytest.skip("systemd-analyze is not installed on this machine")
+    assert ANALYZE is not None
     bad = tmp_path / "skein-agent@.service"
     bad.write_text((UNITS / "skein-agent@.service").read_text()
                    .replace(PREFIX, str(REPO)).replace("WatchdogSec=", "WatchdogSecs="))

@@ -65,7 +65,7 @@ from planner.horizon.reach import (
     reach_boxes,
     tube_boxes,
 )
-from planner.horizon.reference import shifted_plan
+from planner.horizon.reference import Reference, shifted_plan
 from planner.horizon.sparse import INF, Assembled, SparseBuilder, full
 from planner.horizon.types import CostMapData, MilpSize, ObstacleSet, StepInput, VehicleLimits
 
@@ -165,8 +165,12 @@ def step_mode(inp: StepInput) -> str:
     return "switch" if len(inp.goals) == 2 else "single"
 
 
-def build_step_model(inp: StepInput) -> StepModel:
-    """The MILP of one receding-horizon step (see the module docstring)."""
+def build_step_model(inp: StepInput, reference: Reference | None = None) -> StepModel:
+    """The MILP of one receding-horizon step (see the module docstring).
+
+    ``reference``: ``shifted_plan(inp)`` when the caller has it already (it is worked
+    out here otherwise).
+    """
     o = inp.options
     n = o.horizon
     h = o.dt
@@ -189,7 +193,9 @@ def build_step_model(inp: StepInput) -> StepModel:
                            reach)
     # The shifted previous plan centres the search tube and, in 3D, adds a cost point the
     # warm start can aim at.
-    ref = shifted_plan(inp) if (o.search_tube is not None or d == 3) and prune else None
+    ref = None
+    if (o.search_tube is not None or d == 3) and prune:
+        ref = reference if reference is not None else shifted_plan(inp)
     if ref is not None and o.search_tube is not None:
         reach = tube_boxes(reach, ref.positions, o.search_tube, lim.a_max, h)
 

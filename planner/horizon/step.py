@@ -71,8 +71,8 @@ def plan_step(inp: StepInput, clock: Clock | None = None) -> StepResult:
     """
     t0 = clock() if clock is not None else None
     o = inp.options
-    model = build_step_model(inp)
     ref = shifted_plan(inp)
+    model = build_step_model(inp, ref)
     start_idx = start_val = None
     if model.milp is not None and o.use_warm_start:
         start_ref = ref if ref is not None else aimed_plan(inp, model)
