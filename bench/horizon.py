@@ -3,13 +3,14 @@
 Prints tables and writes JSON (default bench/results/horizon.json):
 
 * per-step solve time on paper-2d (N = 10): median and p95, warm against cold start;
-  terrain-3d p95;
+  terrain-3d p95 (with its terrain floors, and without them at its budget);
 * the share of steps needing the fallback at budgets of 50, 100 and 200 ms;
 * mission time against the fixed-horizon optimum on small single-UAV cases, and
   against the bound ``L*/v_max + v_max/(2 a_max)`` on the 2D examples;
 * MILP size per step before and after pruning;
-* safety on every example and on random 2D and 3D scenarios: flown segments
-  collision-free, within v_max and a_max, every waypoint reached.
+* safety on every example and on random 2D and 3D scenarios (and random missions low
+  over a random DEM, with terrain floors): flown segments collision-free, within
+  v_max and a_max, every waypoint reached.
 
     .venv/bin/python bench/horizon.py [--quick] [--json OUT] [--random N]
 """
@@ -124,6 +125,52 @@ def random_scenario(rng: np.random.Generator, dim: int, i: int) -> dict[str, Any
             "vehicles": vehicles, "waypoints": waypoints, "obstacles": obstacles}
 
 
+def random_terrain_scenario(rng: np.random.Generator, i: int) -> dict[str, Any]:
+    """A random mission low over hills: a 24 x 24-cell DEM (10 m cells) of 2-4 bumps up to
+    35 m, 0-2 buildings, 1-2 UAVs, 2-3 waypoints, with the terrain settings of terrain-3d
+    (no terrain in the aim line, a search tube, terrain floors after 3 segments)."""
+    n_cells, cell, clearance = 24, 10.0, 3.0
+    c = (np.arange(n_cells) + 0.5) * cell
+    xx, yy = np.meshgrid(c, c)
+    heights = np.zeros((n_cells, n_cells))
+    for _ in range(int(rng.integers(2, 5))):
+        cx, cy = rng.uniform(40, 200, size=2)
+        sigma = rng.uniform(20, 45)
+        heights += rng.uniform(10, 35) * np.exp(-((xx - cx) ** 2 + (yy - cy) ** 2)
+                                               / (2 * sigma ** 2))
+    heights = np.round(heights, 1)
+    buildings = []
+    for k in range(int(rng.integers(0, 3))):
+        cx, cy = rng.uniform(40, 200, size=2)
+        h = float(heights[int(cy // cell), int(cx // cell)] + rng.uniform(15, 30))
+        buildings.append({"id": f"b{k}", "min": [cx - 6, cy - 6, 0.0],
+                          "max": [cx + 6, cy + 6, h]})
+
+    def free_point() -> list[float]:
+        while True:
+            x, y = rng.uniform(10, 230, size=2)
+            ix, iy = int(x // cell), int(y // cell)
+            ground = heights[max(iy - 1, 0):iy + 2, max(ix - 1, 0):ix + 2].max()
+            q = [float(x), float(y), float(ground + clearance + rng.uniform(4, 10))]
+            if all(not all(b["min"][j] - 3 <= q[j] <= b["max"][j] + 3 for j in range(3))
+                   for b in buildings):
+                return q
+
+    vehicles = [{"id": f"u{k}", "start": free_point(), "v_max": float(rng.uniform(6, 12)),
+                 "a_max": float(rng.uniform(2, 4))} for k in range(int(rng.integers(1, 3)))]
+    waypoints = [{"id": f"w{k}", "position": free_point()}
+                 for k in range(int(rng.integers(2, 4)))]
+    return {"name": f"random-terrain-{i}", "dimensions": 3, "safety_margin": 1.0,
+            "min_separation": 4.0,
+            "planning": {"speed_sides": 8, "accel_sides": 8, "waypoint_tolerance": 2.0,
+                         "max_steps": 300, "line_of_sight_terrain": False,
+                         "search_tube": 30.0, "terrain_exact_segments": 3},
+            "weights": {"altitude": 0.02},
+            "terrain": {"heights": heights.tolist(), "cell_size": cell, "origin": [0.0, 0.0],
+                        "clearance": clearance, "height_step": 3.0},
+            "vehicles": vehicles, "waypoints": waypoints, "obstacles": buildings}
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer scenarios and budgets")
@@ -173,7 +220,17 @@ def main() -> int:
         out["terrain_3d"] = {"solve": stats_ms(solve_times(tres)), "statuses": tres.statuses(),
                              "completed": tres.completed, "mission_time_s": tres.mission_time}
         print("terrain-3d per-step: median {median_ms:.1f} ms, p95 {p95_ms:.1f} ms".format(
-            **out["terrain_3d"]["solve"]))
+            **out["terrain_3d"]["solve"]), f"mission {tres.mission_time} s", tres.statuses())
+        # The same without terrain floors (every segment exact), at the scenario's budget:
+        # solved to optimality these steps take seconds.
+        budget = terrain.planning.budget
+        eres = fly(terrain, budget=budget, terrain_exact_segments=None)
+        out["terrain_3d_exact"] = {"budget_s": budget, "solve": stats_ms(solve_times(eres)),
+                                   "statuses": eres.statuses(), "completed": eres.completed,
+                                   "mission_time_s": eres.mission_time}
+        print("terrain-3d without floors, budget {b:.2f} s: median {median_ms:.1f} ms, "
+              "p95 {p95_ms:.1f} ms".format(b=budget, **out["terrain_3d_exact"]["solve"]),
+              f"mission {eres.mission_time} s", eres.statuses())
 
     # Fixed-horizon reference on small single-UAV cases (every obstacle known).
     base = {"dimensions": 2, "safety_margin": 1.0,
@@ -206,6 +263,8 @@ def main() -> int:
     for dim in (2, 3):
         for i in range(n_rand):
             cases.append((f"random-{dim}d-{i}", scenario_from_dict(random_scenario(rng, dim, i))))
+    for i in range(max(3, n_rand // 2)):  # their cost maps over the DEM take seconds each
+        cases.append((f"random-terrain-{i}", scenario_from_dict(random_terrain_scenario(rng, i))))
     safety = []
     for name, s in cases:
         res = fly(s)

@@ -15,6 +15,7 @@ planning:
   waypoint_tolerance: 3.0
   line_of_sight_terrain: false  # terrain stays out of the trajectory, not of the aim line
   search_tube: 40.0             # m: each plan stays within 40 m (at step N) of the last one
+  terrain_exact_segments: 3     # later segments keep above the terrain under their search box
 
 assignment:
   method: auto

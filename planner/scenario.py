@@ -110,6 +110,10 @@ class PlanningSettings:
     search_tube: float | None = None
     """Half-width [m] at step N of the box around the previous plan that each new plan
     stays in (see ``StepOptions.search_tube``), > 0; None: the whole reachable box."""
+    terrain_exact_segments: int | None = None
+    """3D: segments of each plan that avoid every terrain box exactly, >= 1; later ones
+    keep above the terrain under them (see ``StepOptions.terrain_exact_segments``).
+    None: every segment exact."""
 
 
 @dataclass(frozen=True)
@@ -290,9 +294,15 @@ def _planning(f: Fields, dim: int) -> PlanningSettings:
     tube = f.get("search_tube", as_float, None)
     if tube is not None:
         tube = positive(tube, f.at("search_tube"))
+    exact = f.get("terrain_exact_segments", as_int, None)
+    if exact is not None:
+        if dim != 3:
+            raise ScenarioError(f.at("terrain_exact_segments"),
+                                "only allowed when dimensions is 3")
+        exact = int_at_least(exact, 1, f.at("terrain_exact_segments"))
     f.done()
     return PlanningSettings(dt, horizon, n_e, budget, speed_sides, accel_sides, n_test, tol,
-                            rho, z_ref, max_steps, los_terrain, tube)
+                            rho, z_ref, max_steps, los_terrain, tube, exact)
 
 
 _METHODS = ("auto", "enumeration", "scalable")

@@ -65,6 +65,16 @@ class CorridorPlan:
     """OSQP's own setup + solve time [s]."""
 
 
+def _floors(inp: StepInput, z_floor: FloatArray | None, n: int) -> FloatArray | None:
+    """Floor of samples 1..N: the ground floor and the terrain floors, None without any."""
+    if inp.dim != 3 or (inp.floor_z is None and z_floor is None):
+        return None
+    floor = np.full(n, -np.inf if inp.floor_z is None else float(inp.floor_z))
+    if z_floor is not None:
+        floor = np.maximum(floor, z_floor[1:])
+    return floor
+
+
 def _condensed(n: int, d: int, dt: float) -> tuple[FloatArray, FloatArray]:
     """``v_k = v0 + Mv[k] a`` (k = 1..N) and ``p_k = p0 + k dt v0 + Mp[k] a``."""
     mv = np.zeros((n, n))
@@ -80,10 +90,13 @@ def _condensed(n: int, d: int, dt: float) -> tuple[FloatArray, FloatArray]:
 
 
 def corridor_plan(inp: StepInput, ref_pos: FloatArray, faces: CorridorFaces,
-                  x_goal: FloatArray, track_weight: float = W_TRACK) -> CorridorPlan | None:
+                  x_goal: FloatArray, track_weight: float = W_TRACK,
+                  z_floor: FloatArray | None = None) -> CorridorPlan | None:
     """Solve the corridor QP; None when OSQP finds it infeasible or returns no number.
 
     ``track_weight``: how much the reference counts (small when it is only a brake plan).
+    ``z_floor``: (N+1,) per-sample floors (the model's terrain floors, -inf where none),
+    kept like the ground floor: softly, on top of ``floor_z``.
     """
     o = inp.options
     n = o.horizon
@@ -98,7 +111,7 @@ def corridor_plan(inp: StepInput, ref_pos: FloatArray, faces: CorridorFaces,
     base_p = np.tile(p0, n) + kk * h * np.tile(v0, n)
     base_v = np.tile(v0, n)
     n_s = faces.k.size
-    floor = inp.floor_z if d == 3 else None
+    floor = _floors(inp, z_floor, n)
     n_f = n if floor is not None else 0
     nx = nv + n_s + n_f
 

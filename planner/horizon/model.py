@@ -29,7 +29,9 @@ Constraints, with the equation each implements:
   must stay within ``ε`` once there and be at rest at ``N``;
 - inter-UAV separation ``|p_k - q_k|_∞ >= d_sep`` (binaries per pair and step,
   inter-sample trick on the relative motion);
-- floor ``z_k >= floor_z`` (3D) as a column bound.
+- floor ``z_k >= floor_z`` (3D) as a column bound;
+- with ``terrain_exact_segments``, the far segments' terrain floors as column bounds in
+  place of their terrain pairs (:mod:`planner.horizon.floors`).
 
 Objective (eq. 21 made consistent, in seconds of remaining mission):
 
@@ -48,6 +50,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.geometry import EPS
+from planner.horizon.floors import terrain_floors
 from planner.horizon.limits import directions, inscribed_factor, polygon_rows
 from planner.horizon.prune import (
     boxes_overlap,
@@ -143,9 +146,13 @@ class StepModel:
     los_tests: int
     reach_accel: float = 0.0
     """a_max, for heuristics that need to know how far a plan can bend in one step."""
+    z_floor: FloatArray | None = None
+    """(N+1,): the terrain floor each sample keeps above (-inf where its segments are
+    exact; see planner.horizon.floors), None when no segment has a floor."""
 
 
-def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes) -> StepModel:
+def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes,
+                z_floor: FloatArray | None = None) -> StepModel:
     d = inp.dim
     n = inp.options.horizon
     e = np.zeros(0, dtype=np.int64)
@@ -155,7 +162,7 @@ def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes) -> StepModel:
         -np.ones((n + 1, d), dtype=np.int64), -np.ones((n, d), dtype=np.int64),
         -np.ones((n, d), dtype=np.int64), -1, -np.ones(n + 1, dtype=np.int64), e, e, e,
         np.zeros((0, d)), np.zeros(0), SepTable(f_a=np.zeros((0, d))), e, MilpSize(),
-        unpruned_size(inp), inp.options.line_of_sight_tests,
+        unpruned_size(inp), inp.options.line_of_sight_tests, z_floor=z_floor,
     )
 
 
@@ -198,6 +205,10 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
         ref = reference if reference is not None else shifted_plan(inp)
     if ref is not None and o.search_tube is not None:
         reach = tube_boxes(reach, ref.positions, o.search_tube, lim.a_max, h)
+    floored = np.zeros(n, dtype=bool)
+    if d == 3 and prune and o.terrain_exact_segments is not None:
+        reach, floored = terrain_floors(reach, inp.obstacles, o.terrain_exact_segments,
+                                        w1, eps_goal, delta)
 
     B = SparseBuilder()
     P, V, Acc, S = add_motion(B, p0, v0, lim, reach, n, h, o.speed_sides, o.accel_sides,
@@ -353,8 +364,12 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
 
     batches: list[dict[str, NDArray]] = []
     if len(obs):
+        skip = None
+        if floored.any():  # a floored segment needs no terrain pairs
+            skip = np.zeros((slot_kind.size, len(obs)), dtype=bool)
+            skip[:n] = floored[:, None] & obs.ground[None, :]
         batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, slot_kind, slot_idx, prune,
-                               los_obstacle)
+                               los_obstacle, skip)
         batches.append(batch)
         extra = first_segment_silhouettes(obs, p0, batch) if o.first_segment_tangents else None
         if extra is not None:
@@ -391,7 +406,7 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
     sep, reason = separation(B, batches, lo0, hi0, lo1, hi1, P, p0, X, s_grid, n, delta,
                               prune, o.recovery_weight, d)
     if reason:
-        return _infeasible(inp, reason, reach)
+        return _infeasible(inp, reason, reach, _sample_floors(reach, floored))
     if sep.sigma.size:
         sigma_cols.append(sep.sigma[sep.sigma >= 0])
     milp = B.assemble()
@@ -400,8 +415,18 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
         milp, "", mode, d, n, h, p0, v0, w1, reach, P, V, Acc, S, L, g, lam_col, lam_map,
         lam_point, lam_x, lam_c, sep,
         np.concatenate(sigma_cols) if sigma_cols else np.zeros(0, dtype=np.int64),
-        size, unpruned_size(inp), n_test, lim.a_max,
+        size, unpruned_size(inp), n_test, lim.a_max, _sample_floors(reach, floored),
     )
+
+
+def _sample_floors(reach: ReachBoxes, floored: NDArray[np.bool_]) -> FloatArray | None:
+    """Lower z bound of each sample that ends a floored segment (-inf elsewhere)."""
+    if not floored.any():
+        return None
+    ends = np.zeros(floored.size + 1, dtype=bool)
+    ends[:-1] |= floored
+    ends[1:] |= floored
+    return np.where(ends, reach.p_lo[:, 2], -np.inf)
 
 
 def _candidates_3d(inp: StepInput, mi: int, reach: ReachBoxes, obs: ObstacleSet,
@@ -491,17 +516,20 @@ def add_motion(
 def obstacle_batch(
     obs: ObstacleSet, p0: FloatArray, lo0: FloatArray, hi0: FloatArray, lo1: FloatArray,
     hi1: FloatArray, slot_kind: IntArray, slot_idx: IntArray, prune: bool,
-    los_obstacle: NDArray[np.bool_],
+    los_obstacle: NDArray[np.bool_], skip: NDArray[np.bool_] | None = None,
 ) -> dict[str, NDArray]:
     """(slot, obstacle) pairs whose slot box meets the obstacle's box, with their faces.
 
-    Line-of-sight slots only pair with the obstacles of ``los_obstacle``.
+    Line-of-sight slots only pair with the obstacles of ``los_obstacle``; ``skip``
+    ``(slots, obstacles)`` leaves out pairs kept clear otherwise (terrain floors).
     """
     if prune:
         hit = boxes_overlap(np.minimum(lo0, lo1), np.maximum(hi0, hi1), obs.lo, obs.hi)
     else:
         hit = np.ones((lo0.shape[0], len(obs)), dtype=bool)
     hit &= (slot_kind != KIND_LOS)[:, None] | los_obstacle[None, :]
+    if skip is not None:
+        hit &= ~skip
     rec_obs = inside_depth(obs, p0) > EPS
     ps, po = np.nonzero(hit)
     owner, face, local = expand_faces(obs, po)

@@ -47,6 +47,8 @@ class MilpRun:
     """HiGHS's own run time [s] (the start's completion LP included)."""
     start_accepted: bool = False
     """A MIP start was given and its completion LP was feasible."""
+    infeasible: bool = False
+    """HiGHS proved that the model has no solution."""
 
 
 def run_highs(
@@ -154,4 +156,5 @@ def _run_once(
         objective=float(info.objective_function_value) if x is not None else None,
         gap=gap, nodes=int(info.mip_node_count), run_time=float(h.getRunTime()) + lp_time,
         start_accepted=start is not None,
+        infeasible=ms == highspy.HighsModelStatus.kInfeasible,
     )

@@ -21,6 +21,7 @@ the limits last (:func:`~planner.horizon.brake.sanitise_setpoint`).
 from __future__ import annotations
 
 from collections.abc import Callable
+from dataclasses import dataclass, replace
 
 import numpy as np
 from numpy.typing import NDArray
@@ -70,13 +71,42 @@ def plan_step(inp: StepInput, clock: Clock | None = None) -> StepResult:
     function of ``inp`` whenever the MILP was not cut short by its time limit.
     """
     t0 = clock() if clock is not None else None
-    o = inp.options
     ref = shifted_plan(inp)
+    tried = _try_milp(inp, ref, clock, t0)
+    if (tried.result is None and tried.model.z_floor is not None
+            and (tried.run is None or tried.run.infeasible)):
+        # The terrain floors only ever remove plans (planner.horizon.floors): when they
+        # leave none, the exact model decides, in what is left of the budget.
+        inp = replace(inp, options=replace(inp.options, terrain_exact_segments=None))
+        tried = _try_milp(inp, ref, clock, t0)
+    if tried.result is not None:
+        return tried.result
+    return _fallback(inp, tried.model, ref, tried.run, tried.note, tried.warm_given, clock,
+                     t0, tried.build_s, tried.limit)
+
+
+@dataclass(frozen=True)
+class _Tried:
+    """One build and solve of the step MILP: a result when it gave a usable plan."""
+
+    result: StepResult | None
+    model: StepModel
+    run: MilpRun | None
+    note: str
+    warm_given: bool
+    build_s: float | None
+    limit: float
+
+
+def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
+              t0: float | None) -> _Tried:
+    o = inp.options
     model = build_step_model(inp, ref)
     start_idx = start_val = None
     if model.milp is not None and o.use_warm_start:
         start_ref = ref if ref is not None else aimed_plan(inp, model)
         start_idx, start_val, _, _ = warm_start_values(model, inp, start_ref)
+    warm_given = start_idx is not None
     t_built = clock() if clock is not None else None
     build_s = None if t0 is None or t_built is None else t_built - t0
     limit = inp.budget - (build_s or 0.0)
@@ -88,13 +118,13 @@ def plan_step(inp: StepInput, clock: Clock | None = None) -> StepResult:
         if run.x is not None:
             dec = decode(model, run.x)
             if _plan_ok(inp, dec.positions):
-                return _milp_result(inp, model, run, dec, start_idx is not None, clock, t0,
-                                    build_s, limit)
+                return _Tried(_milp_result(inp, model, run, dec, warm_given, clock, t0,
+                                           build_s, limit),
+                              model, run, "", warm_given, build_s, limit)
             note = "MILP plan failed the final collision check"
         else:
             note = f"MILP: {run.status}"
-    return _fallback(inp, model, ref, run, note, start_idx is not None, clock, t0, build_s,
-                     limit)
+    return _Tried(None, model, run, note, warm_given, build_s, limit)
 
 
 # ----------------------------------------------------------------------------- MILP
@@ -181,7 +211,7 @@ def _fallback(inp: StepInput, model: StepModel, ref: Reference | None, run: Milp
         faces, pairs = _geometric_faces(inp, ref.positions, prefer)
         lam = -1
         x_goal = inp.goals[0].position
-    cp = corridor_plan(inp, ref.positions, faces, x_goal, track)
+    cp = corridor_plan(inp, ref.positions, faces, x_goal, track, model.z_floor)
     qp_s = None
     if cp is not None and np.all(np.isfinite(cp.positions)):
         status = PlanStatus.CORRIDOR

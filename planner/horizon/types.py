@@ -426,6 +426,13 @@ class StepOptions:
     hundreds of terrain boxes and each brings its face binaries; the tube keeps only
     those near where the vehicle was going. It removes plans, never adds one: every plan
     is still collision-free and within the limits (see :func:`planner.horizon.reach.tube_boxes`)."""
+    terrain_exact_segments: int | None = None
+    """3D: the first this many segments avoid every terrain box exactly (face
+    binaries); each later segment instead keeps above the highest terrain box under
+    its search box, a convex bound with no binaries (see
+    :mod:`planner.horizon.floors`). Conservative: plans stay collision-free. None:
+    every segment exact (the paper's model). Best with ``search_tube``, which keeps
+    the far search boxes small enough for the floors to stay low."""
     corridor_max_iter: int = 4000
     """OSQP iteration cap of the fallback (deterministic, no wall clock)."""
     corridor_slack_weight: float = 1000.0
@@ -457,6 +464,9 @@ class StepOptions:
         if self.search_tube is not None and not (
                 math.isfinite(self.search_tube) and self.search_tube > 0.0):
             raise StepInputError(f"options.search_tube: must be > 0, got {self.search_tube!r}")
+        if self.terrain_exact_segments is not None and self.terrain_exact_segments < 1:
+            raise StepInputError("options.terrain_exact_segments: must be >= 1, got "
+                                 f"{self.terrain_exact_segments!r}")
         if not math.isfinite(self.altitude_reference):
             raise StepInputError("options.altitude_reference: must be finite")
 
@@ -474,6 +484,7 @@ class StepOptions:
             waypoint_tolerance=pl.waypoint_tolerance, smoothing=pl.smoothing,
             altitude_weight=scenario.weights.altitude if scenario.dim == 3 else 0.0,
             altitude_reference=float(z_ref), search_tube=pl.search_tube,
+            terrain_exact_segments=pl.terrain_exact_segments,
         )
         kw.update(overrides)
         return cls(**kw)
