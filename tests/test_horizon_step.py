@@ -111,6 +111,37 @@ def test_switching_is_consistent_with_time_to_go() -> None:
     assert res.positions[-1][0] >= 10 * speed_x - 1.0
 
 
+def test_both_goals_within_one_horizon_are_reached_soon_not_late() -> None:
+    """With w1 and w2 inside one horizon and an altitude penalty, arriving at w2 by step N
+    used to cost the same whenever it happened, so waiting low was optimal at every step
+    and the vehicle never left. The arrival time at w2 now counts: it goes at once."""
+    lim3 = VehicleLimits(6.0, 3.0, climb_max=3.0, descent_max=3.0)
+    w1 = np.array([15.0, 0.0, 15.0])
+    w2 = np.array([30.0, 0.0, 15.0])
+    opts = StepOptions(speed_sides=8, accel_sides=8, altitude_weight=0.05,
+                       waypoint_tolerance=2.0)
+    p, v = np.array([0.0, 0.0, 5.0]), np.zeros(3)
+    warm = None
+    steps = 0
+    for steps in range(1, 25):
+        inp = StepInput(p, v, lim3, (_free_goal(w1), _free_goal(w2)), FREE, options=opts,
+                        route_distance=15.0, warm=warm, floor_z=0.0)
+        res = plan_step(inp)
+        assert res.status == PlanStatus.OPTIMAL
+        if steps == 1:
+            model = build_step_model(inp)
+            assert model.size.binaries > (model.g >= 0).sum() + model.lam_col.size
+            d2 = np.max(np.abs(res.positions - w2), axis=1)
+            assert d2.min() <= opts.planning_tolerance(lim3.a_max) + 1e-6
+            assert int(np.argmax(d2 <= opts.planning_tolerance(lim3.a_max) + 1e-6)) < 10
+        p, v = res.positions[1].copy(), res.velocities[1].copy()
+        warm = res.warm_start(FREE.keys)
+        if np.max(np.abs(p - w1)) <= opts.waypoint_tolerance:
+            break
+    assert np.max(np.abs(p - w1)) <= opts.waypoint_tolerance, f"w1 not reached in {steps} s"
+    assert steps <= 8  # 15 m along and 10 m up at 6 m/s, 3 m/s²
+
+
 def test_plans_around_a_wall_are_collision_free_between_samples() -> None:
     obs, goal, cm = wall_world()
     for y in (-3.0, 0.0, 2.5):

@@ -5,9 +5,10 @@ Variables (``k`` the step, ``d`` the dimension, ``N`` the horizon):
 - ``p_k, v_k`` for ``k = 1..N`` and ``a_k`` for ``k = 0..N-1`` (``p_0, v_0`` are data);
 - ``s_k >= |a_k|`` componentwise (the smoothing term ``ρ Σ|a|₁``);
 - ``l_line``, the length of the terminal line ``p_N -> x_opt`` (polygonal norm);
-- binaries ``g_k`` (w1 reached at step ``k``, eqs. 19-20), ``λ_i`` (cost point, eqs.
-  14-16) and ``β`` (one per usable face of each obstacle on each segment, and per
-  piece of the line-of-sight test, and per face of each other UAV's separation box);
+- binaries ``g_k`` (w1 reached at step ``k``, eqs. 19-20), ``h_k`` (w2 reached at step
+  ``k``), ``λ_i`` (cost point, eqs. 14-16) and ``β`` (one per usable face of each
+  obstacle on each segment, and per piece of the line-of-sight test, and per face of
+  each other UAV's separation box);
 - recovery slacks ``σ >= 0`` only for what the vehicle is already inside of at ``p_0``.
 
 Constraints, with the equation each implements:
@@ -35,7 +36,9 @@ Constraints, with the equation each implements:
 
 Objective (eq. 21 made consistent, in seconds of remaining mission):
 
-- w1 not final, w2 given: ``(l_line + c_opt)/v_max + (1 - Σ g) D(w1, w2)/v_max``;
+- w1 not final, w2 given: ``(l_line + c_opt)/v_max + (1 - Σ g) D(w1, w2)/v_max
+  + Σ_k (k - N) Δt h_k``: ``h_k``, w2 reached at step ``k`` (after w1), exists where w2
+  is within reach; without it, arriving at w2 by step ``N`` costs the same at any step;
 - w1 final: ``Σ k Δt g_k + (1 - Σ g)(N Δt + v_max/(2 a_max) + (l_line + c_opt)/v_max)``
   (``l_line`` is released when ``Σ g = 1``; the braking term ``v_max / (2 a_max)``
   keeps the two branches in the same units: arrival at rest);
@@ -270,6 +273,9 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
             B.add_rows(c, vals, -INF, vbar)
             vals[:, 0] = -1.0
             B.add_rows(c, vals, -INF, vbar)
+
+    if mode == "switch" and n_g:
+        _add_second_arrival(B, P, g, inp.goals[1].position, reach, eps_goal, h, prune)
 
     # ---- cost-point candidates, eqs. 14-16 (pruned, see planner.horizon.prune)
     obs = inp.obstacles
@@ -571,6 +577,39 @@ def first_segment_silhouettes(obs: ObstacleSet, p0: FloatArray, batch: dict[str,
                 local=np.concatenate(local), a=a, b0=b, b1=b, owner_is_global=np.ones(1))
 
 
+def _add_second_arrival(B: SparseBuilder, P: IntArray, g: IntArray, w2: FloatArray,
+                        reach: ReachBoxes, eps: float, h: float, prune: bool) -> None:
+    """Binaries ``h_k`` (w2 reached at step ``k``, after w1) costing ``(k - N) Δt``.
+
+    When both goals lie within one horizon, the plan that reaches w2 by step ``N`` has
+    cost-to-go 0 whenever it gets there, so the objective alone does not say "sooner";
+    with an altitude penalty, waiting low and climbing late is then the optimum at every
+    step, and the vehicle never leaves. Counting w2's arrival time like a final
+    waypoint's (eqs. 19-20 with w2) makes the objective time-consistent again.
+    """
+    n = P.shape[0] - 1
+    d = P.shape[1]
+    ks = np.arange(1, n + 1)
+    ok = np.all((w2 >= reach.p_lo[1:] - eps) & (w2 <= reach.p_hi[1:] + eps), axis=1)
+    if not prune:
+        ok[:] = True
+    first_g = int(np.flatnonzero(g >= 0)[0])
+    kk = ks[ok & (ks > first_g)]  # w1 first, so w2 at least one step later
+    if kk.size == 0:
+        return
+    hc = B.add_cols(kk.size, 0.0, 1.0, cost=(kk - n) * h, integer=True)
+    B.add_rows(hc[None, :], 1.0, -INF, 1.0)
+    for col, k in zip(hc.tolist(), kk.tolist(), strict=True):
+        m = np.maximum(np.maximum(reach.p_hi[k] - w2, w2 - reach.p_lo[k]) - eps, 0.0)
+        for sign in (1.0, -1.0):  # ±(p_k - w2) <= ε + M (1 - h_k)
+            c = np.column_stack([P[k], np.full(d, col)])
+            B.add_rows(c, np.column_stack([np.full(d, sign), m]), -INF,
+                       sign * w2 + eps + m)
+        before = g[1:k][g[1:k] >= 0]  # h_k <= Σ_{j<k} g_j
+        B.add_rows(np.concatenate([[col], before])[None, :],
+                   np.concatenate([[1.0], -np.ones(before.size)])[None, :], -INF, 0.0)
+
+
 def _add_goal_bounds(
     B: SparseBuilder, mode: str, U: FloatArray, L: int, C: int, pn: IntArray, g: IntArray,
     inp: StepInput, reach: ReachBoxes,
@@ -780,6 +819,7 @@ def unpruned_size(inp: StepInput) -> MilpSize:
     maps = [inp.goals[0].cost_map] if mode != "switch" else [g.cost_map for g in inp.goals]
     n_lam = sum(max(1, int(np.isfinite(m.costs).sum())) for m in maps)
     n_g = 0 if mode == "single" else n
+    n_h = n - 1 if mode == "switch" else 0  # w2 arrival at steps 2..N (after w1)
     cont = 3 * n * d + (n * d if o.smoothing > 0 else 0) + 1 + (n if floor_rec else 0) + d + 1
     n_sig = n * int(rec_obs.sum())
     uav_bin = 0
@@ -791,7 +831,7 @@ def unpruned_size(inp: StepInput) -> MilpSize:
             rec = n_seg > 0 and bool(np.max(np.abs(p0 - other.positions[0])) < inp.d_sep - EPS)
             n_sig += n_seg if rec else 0
             uav_rows += n_seg * (2 * 2 * d + 1)
-    binaries = n_g + n_lam + (n + n_test) * sum_f + uav_bin
+    binaries = n_g + n_h + n_lam + (n + n_test) * sum_f + uav_bin
     ns = polygon_rows(d, o.speed_sides, 1.0)[0].shape[0]
     na = polygon_rows(d, o.accel_sides, 1.0)[0].shape[0]
     reach_rows = {"single": 0, "switch": 2 * d * n, "final": 2 * d * n + 2 * d}[mode]
@@ -800,7 +840,7 @@ def unpruned_size(inp: StepInput) -> MilpSize:
             + (2 if mode == "switch" else 1) + ns * (3 if mode == "switch" else 2)
             + (ns if n_g else 0) + d + 1
             + (n if floor_rec else 0) + obs_rows
-            + uav_rows)
+            + uav_rows + (1 + n_h * (2 * d + 1) if n_h else 0))
     return MilpSize(cont + n_sig + binaries, binaries, rows, 0)
 
 
