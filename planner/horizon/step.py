@@ -9,7 +9,9 @@ Order of resort (architecture.md):
 
 1. HiGHS on the step MILP (:mod:`planner.horizon.model`), with the shifted previous
    solution as MIP start, time limit = budget less build time. Solved to its gap:
-   ``OPTIMAL``; stopped at the limit with a solution: ``INCUMBENT``.
+   ``OPTIMAL``; stopped at the limit with a solution: ``INCUMBENT``. With terrain
+   floors (:mod:`planner.horizon.floors`), a model HiGHS proves infeasible is built
+   and solved again without them, in what is left of the budget.
 2. No solution (infeasible, or nothing by the limit): the OSQP QP on the corridor
    of the shifted previous binaries (:mod:`planner.horizon.corridor`): ``CORRIDOR``.
 3. That fails too: brake along ``-v`` to a stop: ``BRAKE``.
