@@ -116,20 +116,13 @@ def test_an_agent_killed_mid_mission_has_its_waypoints_flown_by_others(tmp_path:
         async with LocalSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
                               log=lambda _: None) as swarm:
             m = swarm.monitor
-            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
-            routes = m.first_routes()
-            assert routes is not None
-            victim = max(routes, key=lambda u: len(routes[u]))
-            assert len(routes[victim]) >= 2
-            await swarm.wait_for(lambda m: any(v[0].uav_id == victim
-                                               for v in m.visits.values()), 60,
-                                 f"a visit by {victim}")
+            victim, route = await longest_route_after_a_visit(swarm)
             swarm.kill_agent(victim, signal.SIGKILL)
             code = await swarm.wait_leader(90)
             await swarm.finish(offline=False, plot=False, leader_exit=code)
             assert code == 0
             assert_each_visited_once(m)
-            orphans = [w for w in routes[victim] if m.visits[w][0].uav_id != victim]
+            orphans = [w for w in route if m.visits[w][0].uav_id != victim]
             assert orphans, "the victim visited its whole route before it was killed"
             assert all(m.visits[w][0].epoch >= 2 for w in orphans)
             assert swarm.agents[victim].returncode == -signal.SIGKILL
@@ -166,11 +159,16 @@ def test_the_leader_killed_and_restarted_completes_the_mission(tmp_path: Path) -
     run(body)
 
 
-def longest_route(m: SwarmMonitor) -> tuple[str, tuple[str, ...]]:
-    routes = m.first_routes()
+async def longest_route_after_a_visit(swarm: LocalSwarm) -> tuple[str, tuple[str, ...]]:
+    """The UAV with the longest first route (two waypoints or more) and that route, once
+    it has visited one of them."""
+    await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
+    routes = swarm.monitor.first_routes()
     assert routes is not None
     victim = max(routes, key=lambda u: len(routes[u]))
     assert len(routes[victim]) >= 2, routes
+    await swarm.wait_for(lambda m: any(v[0].uav_id == victim for v in m.visits.values()),
+                         60, f"a visit by {victim}")
     return victim, routes[victim]
 
 
@@ -183,10 +181,7 @@ def test_a_vehicle_whose_link_is_cut_holds_and_its_waypoints_are_flown_by_others
         async with RelayedSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
                                 log=lambda _: None) as swarm:
             m = swarm.monitor
-            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
-            victim, route = longest_route(m)
-            await swarm.wait_for(lambda m: any(v[0].uav_id == victim for v in m.visits.values()),
-                                 60, f"a visit by {victim}")
+            victim, route = await longest_route_after_a_visit(swarm)
             swarm.relays[victim].cut()
             t_cut = time.monotonic()
             track = m.uavs[victim]
@@ -236,10 +231,7 @@ def test_a_restarted_leader_learns_the_visits_of_an_agent_killed_before(
         async with LocalSwarm(options(small_scenario(tmp_path), tmp_path / "out"),
                               log=lambda _: None) as swarm:
             m = swarm.monitor
-            await swarm.wait_for(lambda m: m.first_routes() is not None, 60, "an assignment")
-            victim, _ = longest_route(m)
-            await swarm.wait_for(lambda m: any(v[0].uav_id == victim for v in m.visits.values()),
-                                 60, f"a visit by {victim}")
+            victim, _ = await longest_route_after_a_visit(swarm)
             swarm.kill_agent(victim, signal.SIGKILL)
             first = swarm.leader
             assert first is not None

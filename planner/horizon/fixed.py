@@ -30,7 +30,7 @@ from numpy.typing import NDArray
 
 from planner.geometry import EPS
 from planner.horizon.model import KIND_TRAJ, add_motion, obstacle_batch, separation
-from planner.horizon.reach import reach_boxes
+from planner.horizon.reach import big_m_to, reach_boxes, steps_near
 from planner.horizon.solver import run_highs
 from planner.horizon.sparse import INF, SparseBuilder, full
 from planner.horizon.types import (
@@ -188,7 +188,7 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
     ks = np.arange(1, n + 1)
     g = -np.ones((n_w, n + 1), dtype=np.int64)
     for j in range(n_w):
-        ok = np.all((wps[j] >= reach.p_lo[1:] - eps) & (wps[j] <= reach.p_hi[1:] + eps), axis=1)
+        ok = steps_near(reach, wps[j], eps)[1:]
         kk = ks[ok]
         if kk.size == 0:
             return failed("infeasible")
@@ -197,7 +197,7 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
     for j in range(n_w):
         kk = np.flatnonzero(g[j] >= 0)
         B.add_rows(g[j, kk][None, :], 1.0, 1.0, 1.0)
-        M = np.maximum(np.maximum(reach.p_hi - wps[j], wps[j] - reach.p_lo) - eps, 0.0)
+        M = big_m_to(reach, wps[j], eps)
         if j < n_w - 1:
             kr = np.repeat(kk, d)
             ir = np.tile(np.arange(d), kk.size)

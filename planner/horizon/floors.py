@@ -29,7 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.geometry import EPS
-from planner.horizon.reach import ReachBoxes
+from planner.horizon.reach import ReachBoxes, steps_near
 from planner.horizon.types import ObstacleSet
 
 FloatArray = NDArray[np.float64]
@@ -57,8 +57,7 @@ def terrain_floors(reach: ReachBoxes, obs: ObstacleSet, exact_segments: int,
     g_top = obs.hi[ground, 2]
     p_lo = reach.p_lo.copy()
     hi_z = reach.p_hi[:, 2]
-    at_goal = np.all((reach.p_lo <= goal + goal_tolerance)
-                     & (reach.p_hi >= goal - goal_tolerance), axis=1)
+    at_goal = steps_near(reach, goal, goal_tolerance)
     near_goal = at_goal[:-1] | at_goal[1:]
     for j in range(first, n):
         lo = np.minimum(reach.p_lo[j, :2], reach.p_lo[j + 1, :2]) - margin

@@ -66,9 +66,11 @@ from planner.horizon.prune import (
 )
 from planner.horizon.reach import (
     ReachBoxes,
+    big_m_to,
     box_max_dot,
     box_min_dot,
     reach_boxes,
+    steps_near,
     tube_boxes,
 )
 from planner.horizon.reference import Reference, shifted_plan
@@ -232,7 +234,7 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
     g = -np.ones(n + 1, dtype=np.int64)
     if mode != "single":
         ks = np.arange(1, n + 1)
-        ok = np.all((w1 >= reach.p_lo[1:] - eps_goal) & (w1 <= reach.p_hi[1:] + eps_goal), axis=1)
+        ok = steps_near(reach, w1, eps_goal)[1:]
         if not prune:
             ok[:] = True
         kk = ks[ok]
@@ -251,7 +253,7 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
         # vehicle is within min(|j - k| Δt v_max, M_j) of the ε-box (for a final w1 it
         # stays inside once there). With g_k = 1 at j = k this is eqs. 19-20; for
         # fractional g it keeps the LP from "reaching" w1 without going near it.
-        M = np.maximum(np.maximum(reach.p_hi - w1, w1 - reach.p_lo) - eps_goal, 0.0)
+        M = big_m_to(reach, w1, eps_goal)
         k_of = np.flatnonzero(g >= 0)
         j = np.arange(1, n + 1)
         jr = np.repeat(j, d)
@@ -590,7 +592,7 @@ def _add_second_arrival(B: SparseBuilder, P: IntArray, g: IntArray, w2: FloatArr
     n = P.shape[0] - 1
     d = P.shape[1]
     ks = np.arange(1, n + 1)
-    ok = np.all((w2 >= reach.p_lo[1:] - eps) & (w2 <= reach.p_hi[1:] + eps), axis=1)
+    ok = steps_near(reach, w2, eps)[1:]
     if not prune:
         ok[:] = True
     first_g = int(np.flatnonzero(g >= 0)[0])
@@ -598,9 +600,10 @@ def _add_second_arrival(B: SparseBuilder, P: IntArray, g: IntArray, w2: FloatArr
     if kk.size == 0:
         return
     hc = B.add_cols(kk.size, 0.0, 1.0, cost=(kk - n) * h, integer=True)
+    big_m = big_m_to(reach, w2, eps)
     B.add_rows(hc[None, :], 1.0, -INF, 1.0)
     for col, k in zip(hc.tolist(), kk.tolist(), strict=True):
-        m = np.maximum(np.maximum(reach.p_hi[k] - w2, w2 - reach.p_lo[k]) - eps, 0.0)
+        m = big_m[k]
         for sign in (1.0, -1.0):  # ±(p_k - w2) <= ε + M (1 - h_k)
             c = np.column_stack([P[k], np.full(d, col)])
             B.add_rows(c, np.column_stack([np.full(d, sign), m]), -INF,

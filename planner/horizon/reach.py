@@ -96,6 +96,20 @@ def tube_boxes(reach: ReachBoxes, ref_positions: FloatArray, half_width: float,
     return ReachBoxes(lo, hi, reach.v_lo, reach.v_hi, reach.empty)
 
 
+def steps_near(reach: ReachBoxes, point: FloatArray, tol: float) -> NDArray[np.bool_]:
+    """``(N+1,)``: step ``k``'s position box comes within ``tol`` (∞-norm) of ``point``,
+    so a plan may be within ``tol`` of it at step ``k`` (eqs. 19-20 can be met there)."""
+    return np.asarray(np.all((point >= reach.p_lo - tol) & (point <= reach.p_hi + tol),
+                             axis=1))
+
+
+def big_m_to(reach: ReachBoxes, point: FloatArray, tol: float) -> FloatArray:
+    """``(N+1, d)``: how far each step's box reaches beyond ``point ± tol`` per axis, the
+    tight ``M`` of ``|p_k - point|_∞ <= tol + M (1 - g_k)`` (eqs. 19-20)."""
+    return np.asarray(np.maximum(np.maximum(reach.p_hi - point, point - reach.p_lo) - tol,
+                                 0.0))
+
+
 def box_min_dot(a: FloatArray, lo: FloatArray, hi: FloatArray) -> FloatArray:
     """Row-wise ``min over the box [lo, hi] of a . p`` for ``(n, d)`` arrays."""
     return np.asarray(np.sum(np.where(a > 0.0, a * lo, a * hi), axis=-1))
