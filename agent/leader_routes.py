@@ -6,15 +6,14 @@ nearest-first fallback when it fails. Pure (no I/O, no clock); runs in a worker 
 from __future__ import annotations
 
 import contextlib
-from collections.abc import Mapping, Sequence
-
-import numpy as np
+from collections.abc import Mapping
 
 from agent.leader import AssignRequest
-from agent.obstacles import ObstacleMessageError, polytope_of
 from comms.messages import ObstacleDiscovered
+from comms.obstacles import ObstacleMessageError, polytope_of
 from planner.geometry import Polytope
 from planner.scenario import Scenario
+from planner.tasking import greedy_routes, push_out
 
 
 def assignment_obstacles(
@@ -28,46 +27,6 @@ def assignment_obstacles(
         with contextlib.suppress(ObstacleMessageError):
             obstacles.append(polytope_of(report, scenario.dim, scenario.safety_margin, unknown))
     return tuple(obstacles)
-
-
-def push_out(point: Sequence[float], obstacles: Sequence[Polytope],
-             clearance: float = 0.05) -> tuple[float, ...]:
-    """`point`, moved just outside any obstacle it lies in (through the nearest face),
-    so that the visibility graph can start from it. A UAV may fly inside an obstacle's
-    safety margin."""
-    p = np.asarray(point, dtype=np.float64)
-    for _ in range(4):
-        inside = [o for o in obstacles if o.contains(p)]
-        if not inside:
-            break
-        for o in inside:
-            depth = o.b - o.A @ p  # >= 0 on every face when inside
-            face = int(np.argmin(depth))
-            p = p + (depth[face] + clearance) * o.A[face]
-    return tuple(float(x) for x in p)
-
-
-def greedy_routes(
-    starts: Mapping[str, Sequence[float]],
-    waypoints: Mapping[str, Sequence[float]],
-    speeds: Mapping[str, float],
-) -> dict[str, list[str]]:
-    """Nearest-first fallback (straight-line times): repeatedly give the waypoint that
-    ends earliest to the UAV that reaches it earliest."""
-    ends = {u: np.asarray(p, dtype=np.float64) for u, p in starts.items()}
-    times = dict.fromkeys(starts, 0.0)
-    routes: dict[str, list[str]] = {u: [] for u in starts}
-    left = dict(waypoints)
-    while left and ends:
-        best = min(
-            ((times[u] + float(np.linalg.norm(np.asarray(q) - ends[u])) / speeds[u], u, w)
-             for u in ends for w, q in left.items()),
-        )
-        t, u, w = best
-        routes[u].append(w)
-        times[u] = t
-        ends[u] = np.asarray(left.pop(w), dtype=np.float64)
-    return routes
 
 
 def solve_request(
@@ -106,7 +65,5 @@ def solve_request(
 
 __all__ = [
     "assignment_obstacles",
-    "greedy_routes",
-    "push_out",
     "solve_request",
 ]

@@ -56,7 +56,6 @@ from typing import Any
 import numpy as np
 
 from agent.agent_config import AgentConfig, AgentConfigError
-from agent.obstacles import ObstacleMessageError, geometry_of, polytope_of
 from agent.peers import PeerTable
 from agent.planning_worker import PlanJob, PlanningWorker, PlanOutcome
 from agent.route import AssignmentOutcome, RouteState
@@ -77,6 +76,7 @@ from comms.messages import (
     UavState,
     WaypointVisited,
 )
+from comms.obstacles import ObstacleMessageError, geometry_of, polytope_of
 from comms.session import CommsError, Received, SwarmSession
 from planner.frames import Vector3
 from planner.geometry import Polytope

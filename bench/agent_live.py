@@ -34,7 +34,6 @@ import time
 from dataclasses import replace
 from pathlib import Path
 
-from agent.cmd_sim import vehicle_specs
 from comms.config import free_local_port, loopback_settings
 from comms.keys import KeyKind
 from comms.messages import AgentStatus, AssignedWaypoint, Assignment, Command, WaypointVisited
@@ -42,7 +41,7 @@ from comms.session import SwarmSession
 from planner.scenario import load_scenario
 from planner.tasking import assign_mission
 from replay.reader import read_messages
-from replay.sim_main import start_vehicles
+from replay.sim.fleet import start_vehicles, vehicle_specs
 
 REPO = Path(__file__).resolve().parents[1]
 SWARM = "bench"

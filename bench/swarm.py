@@ -36,7 +36,7 @@ from typing import Any
 import numpy as np
 import yaml
 
-from agent.swarm import LocalSwarm, SwarmOptions
+from agent.cli.swarm import LocalSwarm, SwarmOptions
 from planner.scenario import scenario_from_dict
 from replay.reader import read_messages
 

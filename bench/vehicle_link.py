@@ -26,9 +26,9 @@ import time
 from pathlib import Path
 
 from agent.vehicle import MavsdkVehicle, SpeedLimits
-from replay.clock import RealTimeClock
-from replay.mavlink_vehicle import MavlinkVehicle
-from replay.sim_main import VehicleRunner, VehicleSpec, build_vehicle
+from replay.sim.clock import RealTimeClock
+from replay.sim.fleet import VehicleRunner, VehicleSpec, build_vehicle
+from replay.sim.mavlink_vehicle import MavlinkVehicle
 
 
 def _free_port() -> int:

@@ -138,3 +138,43 @@ def assignment_report(ma: MissionAssignment, *, wall_time_s: float | None = None
     if wall_time_s is not None:
         report["solve_time_s"] = wall_time_s
     return report
+
+
+def push_out(point: Sequence[float], obstacles: Sequence[Polytope],
+             clearance: float = 0.05) -> tuple[float, ...]:
+    """`point`, moved just outside any obstacle it lies in (through the nearest face),
+    so that the visibility graph can start from it. A UAV may fly inside an obstacle's
+    safety margin."""
+    p = np.asarray(point, dtype=np.float64)
+    for _ in range(4):
+        inside = [o for o in obstacles if o.contains(p)]
+        if not inside:
+            break
+        for o in inside:
+            depth = o.b - o.A @ p  # >= 0 on every face when inside
+            face = int(np.argmin(depth))
+            p = p + (depth[face] + clearance) * o.A[face]
+    return tuple(float(x) for x in p)
+
+
+def greedy_routes(
+    starts: Mapping[str, Sequence[float]],
+    waypoints: Mapping[str, Sequence[float]],
+    speeds: Mapping[str, float],
+) -> dict[str, list[str]]:
+    """Nearest-first fallback (straight-line times): repeatedly give the waypoint that
+    ends earliest to the UAV that reaches it earliest."""
+    ends = {u: np.asarray(p, dtype=np.float64) for u, p in starts.items()}
+    times = dict.fromkeys(starts, 0.0)
+    routes: dict[str, list[str]] = {u: [] for u in starts}
+    left = dict(waypoints)
+    while left and ends:
+        best = min(
+            ((times[u] + float(np.linalg.norm(np.asarray(q) - ends[u])) / speeds[u], u, w)
+             for u in ends for w, q in left.items()),
+        )
+        t, u, w = best
+        routes[u].append(w)
+        times[u] = t
+        ends[u] = np.asarray(left.pop(w), dtype=np.float64)
+    return routes

@@ -30,7 +30,7 @@ Two vehicle models (:class:`Dynamics`):
   acceleration, what ``skein plan`` flies. An offline recording re-flown this way
   is reproduced bit for bit unless a recorded solve was cut short by its budget.
 * ``autopilot``: the MAVLink simulator's vehicle
-  (:class:`~replay.vehicle_model.PointMassAutopilot` in OFFBOARD), fed the latest
+  (:class:`~replay.sim.autopilot.PointMassAutopilot` in OFFBOARD), fed the latest
   plan's velocity at the agent's setpoint rate, as a live agent flies. For a live
   recording each new plan takes over as late into its step as the recorded solve
   took (until then the previous plan is flown on), as in the flight. The

@@ -16,7 +16,6 @@ from planner.geometry import FloatArray
 from planner.horizon import StepResult, plan_step
 from planner.navigator import Navigator, NavigatorSettings
 from planner.pointmass import double_integrator_step
-from replay.clock import LockStepClock
 from replay.replayer import UNLIMITED_BUDGET_S, RecordedSolve
 from replay.resim_recording import (
     TIME_EPS_S,
@@ -26,8 +25,9 @@ from replay.resim_recording import (
     WorldSpec,
 )
 from replay.resim_world import RecordedWorld, others_at
-from replay.vehicle_model import CommandResult, Mode, PointMassAutopilot
-from replay.vehicle_model import VehicleLimits as AutopilotLimits
+from replay.sim.autopilot import CommandResult, Mode, PointMassAutopilot
+from replay.sim.autopilot import VehicleLimits as AutopilotLimits
+from replay.sim.clock import LockStepClock
 
 SETPOINT_RATE_HZ = 20.0
 """Velocity setpoints per second in the autopilot model (the agent's default rate)."""

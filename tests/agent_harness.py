@@ -1,7 +1,7 @@
 """Real parts for the agent's integration tests: a simulated vehicle on a free UDP port,
 MAVSDK over real UDP (optionally through a relay the test can cut), a zenoh loopback
 hub acting as the leader, and the agent running as a task of the test's event loop;
-and `RelayedSwarm`, the whole local swarm (agent.swarm) with a cuttable relay between
+and `RelayedSwarm`, the whole local swarm (agent.cli.swarm) with a cuttable relay between
 every vehicle and its agent."""
 
 from __future__ import annotations
@@ -20,15 +20,14 @@ from pathlib import Path
 from typing import Any
 
 from agent.agent_config import AgentConfig
-from agent.cmd_sim import vehicle_specs
-from agent.swarm import LocalSwarm, SwarmOptions
+from agent.cli.swarm import LocalSwarm, SwarmOptions
 from agent.uav_agent import UavAgent
 from comms.config import free_local_port, loopback_settings
 from comms.messages import AssignedWaypoint, Assignment, Command, Message
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
-from replay.mavlink_vehicle import MavlinkVehicle
-from replay.sim_main import RunningVehicles, start_vehicles
+from replay.sim.fleet import RunningVehicles, start_vehicles, vehicle_specs
+from replay.sim.mavlink_vehicle import MavlinkVehicle
 
 SWARM = "agenttest"
 ALTITUDE_2D_M = 3.0

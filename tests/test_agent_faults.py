@@ -16,7 +16,7 @@ from comms.messages import (
     group_visits,
     visit_pairs,
 )
-from replay.vehicle_model import Mode
+from replay.sim.autopilot import Mode
 from tests.agent_harness import eventually, flight, run
 
 pytestmark = pytest.mark.integration

@@ -22,7 +22,7 @@ from comms.messages import (
     WaypointVisited,
 )
 from replay.reader import read_messages
-from replay.vehicle_model import Mode
+from replay.sim.autopilot import Mode
 from tests.agent_harness import eventually, flight, run
 
 pytestmark = pytest.mark.integration

@@ -14,14 +14,13 @@ from pathlib import Path
 
 import pytest
 
-from agent.cmd_sim import vehicle_specs
 from comms.config import free_local_port, loopback_settings
 from comms.messages import AgentMode, AssignedWaypoint, Assignment, Command
 from comms.session import SwarmSession
 from planner.scenario import load_scenario
 from replay.reader import read_messages
-from replay.sim_main import start_vehicles
-from replay.vehicle_model import Mode
+from replay.sim.autopilot import Mode
+from replay.sim.fleet import start_vehicles, vehicle_specs
 from tests.agent_harness import (
     ALTITUDE_2D_M,
     SWARM,
@@ -148,7 +147,7 @@ def test_agent_process_notifies_systemd_flies_and_stops_on_sigterm(tmp_path) -> 
 
 
 def test_bad_config_is_one_line_and_exit_2(tmp_path, capsys) -> None:
-    from agent.cli import main
+    from agent.cli.main import main
 
     config = tmp_path / "agent.yaml"
     config.write_text("uav_id: uav1\nscenario: s.yaml\nmavlink_url: udpin://127.0.0.1:1\n"

@@ -10,7 +10,6 @@ from hypothesis import given
 from hypothesis import strategies as st
 
 from agent.agent_config import AgentConfigError, config_from_dict, load_agent_config
-from agent.obstacles import ObstacleMessageError, geometry_of, polytope_of
 from agent.peers import PeerTable
 from agent.route import AssignmentOutcome, RouteState
 from agent.setpoint_stream import (
@@ -33,6 +32,7 @@ from comms.messages import (
     PolytopeGeometry,
     UavState,
 )
+from comms.obstacles import ObstacleMessageError, geometry_of, polytope_of
 from planner.geometry import box, polytope
 from planner.navigator import VISIT_SLACK_M, resample_plan
 from tests.agent_harness import write_scenario

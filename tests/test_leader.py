@@ -16,12 +16,7 @@ from agent.leader import (
     Outbox,
     Phase,
 )
-from agent.leader_routes import (
-    assignment_obstacles,
-    greedy_routes,
-    push_out,
-    solve_request,
-)
+from agent.leader_routes import assignment_obstacles, solve_request
 from comms.messages import (
     AgentMode,
     Assignment,
@@ -35,6 +30,7 @@ from comms.messages import (
     visit_pairs,
 )
 from planner.scenario import Scenario, scenario_from_dict
+from planner.tasking import greedy_routes, push_out
 
 UAVS = ("u1", "u2", "u3")
 
@@ -743,7 +739,7 @@ def test_reported_obstacles_join_the_assignment_obstacles() -> None:
 def test_leader_command_line_sets_the_failsafe_grace_and_rejects_a_bad_one() -> None:
     import argparse
 
-    from agent.cmd_leader import add_arguments, settings_from_args
+    from agent.cli.cmd_leader import add_arguments, settings_from_args
     from planner.fields import ScenarioError
 
     p = argparse.ArgumentParser()

@@ -22,7 +22,6 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-from agent.cmd_sim import vehicle_specs
 from comms.config import free_local_port, loopback_settings
 from comms.messages import (
     AgentMode,
@@ -37,7 +36,7 @@ from planner.horizon import StepResult
 from planner.scenario import load_scenario
 from replay.reader import Recording
 from replay.replayer import recorded_solves, replay_file
-from replay.sim_main import start_vehicles
+from replay.sim.fleet import start_vehicles, vehicle_specs
 from replay.solve_log import TOPIC_OBSTACLES, TOPIC_SOLVE
 from tests.agent_harness import (
     ALTITUDE_2D_M,

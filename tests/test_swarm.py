@@ -1,5 +1,5 @@
 """The whole swarm with real processes: `skein sim`, one `skein agent` per UAV and
-`skein leader`, over zenoh on loopback and UDP MAVLink through MAVSDK (agent.swarm).
+`skein leader`, over zenoh on loopback and UDP MAVLink through MAVSDK (agent.cli.swarm).
 
 Time scale 4: the vehicles and the agents run four times faster than real time.
 """
@@ -20,8 +20,8 @@ from typing import TypeVar
 import pytest
 import yaml
 
-from agent.swarm import LocalSwarm, SwarmOptions
-from agent.swarm_monitor import SwarmMonitor
+from agent.cli.swarm import LocalSwarm, SwarmOptions
+from agent.cli.swarm_monitor import SwarmMonitor
 from comms.keys import KeyKind
 from comms.messages import AgentMode, Command
 from tests.agent_harness import RelayedSwarm

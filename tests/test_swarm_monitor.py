@@ -9,10 +9,10 @@ from pathlib import Path
 
 import pytest
 
-from agent.cmd_swarm import Display, LogTail
-from agent.swarm import SwarmError, SwarmOptions, free_udp_ports
-from agent.swarm_monitor import SwarmMonitor, render_line, render_status
-from agent.swarm_report import build_report, offline_mission_time, parse_vehicle_stats
+from agent.cli.cmd_swarm import Display, LogTail
+from agent.cli.swarm import SwarmError, SwarmOptions, free_udp_ports
+from agent.cli.swarm_monitor import SwarmMonitor, render_line, render_status
+from agent.cli.swarm_report import build_report, offline_mission_time, parse_vehicle_stats
 from comms.messages import (
     AgentMode,
     AgentStatus,

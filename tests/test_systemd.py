@@ -90,7 +90,7 @@ def test_agent_unit_is_a_notify_service_with_a_watchdog_per_uav() -> None:
     assert exec_start[exec_start.index("--uav-id") + 1] == "%i"
     assert "EnvironmentFile" in service
     # the agent's own flags exist
-    from agent.cli import build_parser
+    from agent.cli.main import build_parser
 
     args = build_parser().parse_args(["agent", "--config", "x.yaml", "--uav-id", "uav1",
                                       "--log-level", "info"])
@@ -102,7 +102,7 @@ def test_leader_unit_runs_the_leader_command() -> None:
     exec_start = service["ExecStart"].split()
     assert exec_start[:2] == [f"{PREFIX}/.venv/bin/skein", "leader"]
     assert service["Restart"] == "on-failure"
-    from agent.cli import build_parser
+    from agent.cli.main import build_parser
 
     args = build_parser().parse_args(["leader", "s.yaml", "--zenoh", "z.json5", "--swarm", "s"])
     assert args.swarm == "s"

@@ -17,11 +17,11 @@ from agent.vehicle import (
     limit_velocity,
 )
 from planner.frames import ned_to_enu
-from replay.clock import RealTimeClock
-from replay.mavlink_vehicle import MavlinkVehicle
-from replay.sim_main import VehicleRunner, VehicleSpec, start_vehicles
-from replay.udp_link import UdpLink
-from replay.vehicle_model import Mode, PointMassAutopilot
+from replay.sim.autopilot import Mode, PointMassAutopilot
+from replay.sim.clock import RealTimeClock
+from replay.sim.fleet import VehicleRunner, VehicleSpec, start_vehicles
+from replay.sim.mavlink_vehicle import MavlinkVehicle
+from replay.sim.udp_link import UdpLink
 
 TIME_SCALE = 4.0
 

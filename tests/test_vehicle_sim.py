@@ -18,12 +18,7 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
-from replay.clock import LockStepClock, RealTimeClock
-from replay.geodesy import DEFAULT_ORIGIN, GeoPoint, geodetic_to_ned, ned_to_geodetic
-from replay.mavlink_vehicle import MavlinkVehicle
-from replay.sim_main import SimSpecError, VehicleSpec, numbered_specs, start_vehicles
-from replay.udp_link import LinkUrlError, UdpLink
-from replay.vehicle_model import (
+from replay.sim.autopilot import (
     CommandResult,
     LandedState,
     Mode,
@@ -31,6 +26,11 @@ from replay.vehicle_model import (
     VehicleLimits,
     VehicleModelError,
 )
+from replay.sim.clock import LockStepClock, RealTimeClock
+from replay.sim.fleet import SimSpecError, VehicleSpec, numbered_specs, start_vehicles
+from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint, geodetic_to_ned, ned_to_geodetic
+from replay.sim.mavlink_vehicle import MavlinkVehicle
+from replay.sim.udp_link import LinkUrlError, UdpLink
 
 REPO = Path(__file__).resolve().parents[1]
 VELOCITY_YAW_MASK = 2503  # what MAVSDK sends for set_velocity_ned
@@ -659,7 +659,7 @@ def test_sim_main_stops_cleanly_on_sigterm() -> None:
     port = client.port
     env = {**os.environ, "PYTHONPATH": str(REPO)}
     proc = subprocess.Popen(
-        [sys.executable, "-m", "replay.sim_main", "--count", "2", "--base-port", str(client.port)],
+        [sys.executable, "-m", "replay.sim.fleet", "--count", "2", "--base-port", str(client.port)],
         cwd=REPO,
         env=env,
         stdout=subprocess.PIPE,

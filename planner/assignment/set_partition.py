@@ -33,9 +33,9 @@ import numpy as np
 import scipy.sparse as sp
 
 from planner.assignment.columns import Columns
-from planner.assignment.highs_util import MilpOutcome, solve_milp
 from planner.assignment.mask_search import least_total_search
 from planner.assignment.problem import AssignmentInputError, InfeasibleError
+from planner.highs import MilpOutcome, solve_milp
 
 #: Relative tolerance on times when comparing columns with a threshold.
 _RTOL = 1e-9

@@ -21,14 +21,21 @@ import types
 from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from types import MappingProxyType
+from typing import TYPE_CHECKING
 
-from replay.clock import Clock, RealTimeClock
-from replay.geodesy import DEFAULT_ORIGIN, GeoPoint
-from replay.mavlink_vehicle import MavlinkVehicle, VehicleStats
-from replay.udp_link import UdpLink
-from replay.vehicle_model import PointMassAutopilot, VehicleLimits
+from planner.frames import enu_to_ned
+from replay.sim.autopilot import PointMassAutopilot, VehicleLimits
+from replay.sim.clock import Clock, RealTimeClock
+from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint
+from replay.sim.mavlink_vehicle import MavlinkVehicle, VehicleStats
+from replay.sim.udp_link import UdpLink
+
+if TYPE_CHECKING:
+    from planner.scenario import Scenario
 
 DEFAULT_BASE_PORT = 14540
+DEFAULT_2D_ALTITUDE_M = 10.0
+"""Take-off (and flight) altitude of 2D missions [m above the ground]."""
 _MAX_WAIT_S = 0.05  # how often the loop looks at the stop flag
 
 
@@ -46,7 +53,7 @@ class VehicleSpec:
     v_max_m_s, a_max_m_s2: speed and acceleration limits (Euclidean, > 0).
     host: loopback by default.
     system_id: its MAVLink system id.
-    params: PX4 parameter overrides (`replay.vehicle_model.PARAMS`).
+    params: PX4 parameter overrides (`replay.sim.autopilot.PARAMS`).
     """
 
     uav_id: str
@@ -233,8 +240,23 @@ def run_vehicles(
         runner.close()
 
 
+def vehicle_specs(scenario: Scenario, base_port: int, altitude_2d: float) -> list[VehicleSpec]:
+    """One :class:`replay.sim.fleet.VehicleSpec` per UAV, standing on the ground below its start."""
+    specs = []
+    for i, v in enumerate(scenario.vehicles):
+        x, y = v.start[0], v.start[1]
+        t = scenario.terrain
+        ground = t.height_at(x, y) if t is not None and t.contains_xy(x, y) else 0.0
+        takeoff = altitude_2d if scenario.dim == 2 else max(1.0, v.start[2] - ground)
+        north, east, down = enu_to_ned((x, y, ground))
+        specs.append(VehicleSpec(v.id, base_port + i, (float(north), float(east), float(down)),
+                                 v.v_max, v.a_max, system_id=1 + i,
+                                 params={"MIS_TAKEOFF_ALT": float(takeoff)}))
+    return specs
+
+
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m replay.sim_main --count 4`: vehicles on a line 5 m apart, for manual runs."""
+    """`python -m replay.sim.fleet --count 4`: vehicles on a line 5 m apart, for manual runs."""
     parser = argparse.ArgumentParser(description="Simulated PX4-like point-mass vehicles.")
     parser.add_argument("--count", type=int, default=1, help="number of vehicles")
     parser.add_argument("--base-port", type=int, default=DEFAULT_BASE_PORT,

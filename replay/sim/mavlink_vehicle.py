@@ -19,7 +19,7 @@ What it answers (MAVSDK 4 flies it unmodified):
   else is acked UNSUPPORTED;
 - SET_MODE messages;
 - the parameter protocol (PARAM_REQUEST_READ / _LIST, PARAM_SET, PARAM_VALUE)
-  for the REAL32 parameters in `replay.vehicle_model.PARAMS`;
+  for the REAL32 parameters in `replay.sim.autopilot.PARAMS`;
 - SET_POSITION_TARGET_LOCAL_NED in MAV_FRAME_LOCAL_NED or MAV_FRAME_BODY_NED,
   velocity (type_mask 2503: velocity + yaw) or position; NaN or infinity in a
   used field refuses the setpoint (counted), other masks or frames are counted
@@ -46,10 +46,10 @@ from dataclasses import dataclass
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
-from replay.clock import Clock, LockStepClock
-from replay.geodesy import DEFAULT_ORIGIN, GeoPoint, geodetic_to_ned, ned_to_geodetic
-from replay.udp_link import UdpLink
-from replay.vehicle_model import PARAMS, CommandResult, LandedState, Mode, PointMassAutopilot
+from replay.sim.autopilot import PARAMS, CommandResult, LandedState, Mode, PointMassAutopilot
+from replay.sim.clock import Clock, LockStepClock
+from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint, geodetic_to_ned, ned_to_geodetic
+from replay.sim.udp_link import UdpLink
 
 _log = logging.getLogger(__name__)
 

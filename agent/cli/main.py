@@ -17,14 +17,14 @@ from planner.fields import ScenarioError
 
 # subcommand name -> module implementing it
 COMMANDS: dict[str, str] = {
-    "agent": "agent.cmd_agent",
-    "assign": "agent.cmd_assign",
-    "leader": "agent.cmd_leader",
-    "plan": "agent.cmd_plan",
-    "sim": "agent.cmd_sim",
-    "replay": "agent.cmd_replay",
-    "plot": "agent.cmd_plot",
-    "swarm": "agent.cmd_swarm",
+    "agent": "agent.cli.cmd_agent",
+    "assign": "agent.cli.cmd_assign",
+    "leader": "agent.cli.cmd_leader",
+    "plan": "agent.cli.cmd_plan",
+    "sim": "agent.cli.cmd_sim",
+    "replay": "agent.cli.cmd_replay",
+    "plot": "agent.cli.cmd_plot",
+    "swarm": "agent.cli.cmd_swarm",
 }
 
 EXIT_BAD_INPUT = 2

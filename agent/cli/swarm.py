@@ -44,8 +44,8 @@ from typing import IO, Any
 import yaml
 
 from agent.agent_config import MAX_TIME_SCALE
-from agent.swarm_monitor import SwarmMonitor
-from agent.swarm_report import (
+from agent.cli.swarm_monitor import SwarmMonitor
+from agent.cli.swarm_report import (
     SwarmReport,
     build_report,
     offline_mission_time,

@@ -20,10 +20,10 @@ from typing import Any
 
 import numpy as np
 
-from agent.swarm_monitor import SwarmMonitor
+from agent.cli.swarm_monitor import SwarmMonitor
 from planner.scenario import Scenario
 
-#: What `skein sim` prints per vehicle when it stops (replay.sim_main / agent.cmd_sim).
+#: What `skein sim` prints per vehicle when it stops (replay.sim.fleet / agent.cli.cmd_sim).
 _VEHICLE_LINE = re.compile(
     r"^(?P<uav>\S+): (?P<setpoints>\d+) setpoints, largest offboard gap (?P<gap>\d+) ms, "
     r"(?P<failsafes>\d+) failsafes$")

@@ -8,7 +8,7 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:
-    from agent.swarm_monitor import SwarmMonitor
+    from agent.cli.swarm_monitor import SwarmMonitor
 
 HELP = ("fly the whole swarm on this machine: the leader, one agent and one simulated vehicle "
         "per UAV as separate processes, over zenoh and MAVLink on loopback")
@@ -21,7 +21,7 @@ _NOISE = ("Running HiGHS", "Includes third-party", "Copyright (c)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
-    from agent.swarm import DEFAULT_SWARM
+    from agent.cli.swarm import DEFAULT_SWARM
 
     p.add_argument("scenario", type=Path, help="scenario file (YAML or JSON)")
     p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
@@ -76,7 +76,7 @@ class Display:
         self._last_plain: tuple[float, int, int] | None = None
 
     def update(self, monitor: SwarmMonitor, elapsed_s: float, messages: list[str]) -> None:
-        from agent.swarm_monitor import render_line, render_status
+        from agent.cli.swarm_monitor import render_line, render_status
 
         messages = [m for m in messages if m and not m.startswith(_NOISE)]
         if self.tty:
@@ -104,7 +104,7 @@ def run(args: argparse.Namespace) -> int:
     import signal
     import time
 
-    from agent.swarm import LocalSwarm, SwarmError, SwarmOptions
+    from agent.cli.swarm import LocalSwarm, SwarmError, SwarmOptions
     from planner.fields import ScenarioError
 
     out_dir = args.out if args.out is not None else Path("out") / f"swarm-{args.scenario.stem}"

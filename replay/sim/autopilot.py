@@ -2,7 +2,7 @@
 
 No sockets and no clocks: commands come in as method calls, time as arguments
 (`sim_s` for the physics, `link_s` for the offboard-loss timeout). The MAVLink
-front end (`replay.mavlink_vehicle`) decodes messages into these calls. Every
+front end (`replay.sim.mavlink_vehicle`) decodes messages into these calls. Every
 vector is local NED in metres (north, east, down) about the simulation origin.
 
 The behaviour follows PX4 where it matters to an offboard companion computer:
