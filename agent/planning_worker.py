@@ -7,7 +7,7 @@ the world map (cost maps, known obstacles) are touched only in that thread; a jo
 carries everything the step needs from the loop (state, route, the other UAVs'
 plans, newly known obstacles), so nothing is shared while a solve runs.
 
-Each step has a deadline: the job's wall budget from the moment it is submitted.
+Each step has its wall budget (``budget_s``), counted from the moment it is submitted.
 What the worker spends before the solve (cost maps rebuilt after a new obstacle)
 comes off HiGHS's time limit, so the step as a whole keeps to its budget where it
 can; the fallback chain (incumbent → corridor → brake) does the rest. A thread
@@ -74,8 +74,9 @@ class PlanJob:
     others: tuple[OtherPlan, ...] = ()
     new_obstacles: tuple[Polytope, ...] = ()
     reset_warm: bool = False
-    deadline: float = float("inf")
-    """`time.perf_counter()` by which the step must be done."""
+    submitted_s: float | None = None
+    """`time.perf_counter()` when the step was submitted: its budget counts from here
+    (None: from when the worker starts it)."""
     stamp_ns: int = 0
     """Unix time of the step [ns] (the plan's point 0, the record's log time)."""
 
@@ -93,18 +94,19 @@ class PlanOutcome:
 class PlanningWorker:
     """The navigator of one UAV, driven in one worker thread."""
 
-    def __init__(self, scenario: Scenario, uav_id: str, budget_wall_s: float, *,
+    def __init__(self, scenario: Scenario, uav_id: str, budget_s: float, *,
                  on_solve: Callable[[SolveEvent, int], None] | None = None) -> None:
         """`on_solve(event, stamp_ns)` is called in the worker thread after every solve
         (a recorder), queued behind the step so that the step's result does not wait
         for it; its errors are logged and counted, never raised."""
         self.uav_id = uav_id
-        self.budget_wall_s = budget_wall_s
+        self.budget_s = budget_s
+        """The planner's budget per step [s, wall clock]."""
         self._executor = ThreadPoolExecutor(max_workers=1,
                                             thread_name_prefix=f"skein-plan-{uav_id}",
                                             initializer=lower_thread_priority)
         self.world = WorldMap.of_scenario(scenario)
-        settings = NavigatorSettings.of_scenario(scenario, uav_id, budget=budget_wall_s)
+        settings = NavigatorSettings.of_scenario(scenario, uav_id, budget_s=budget_s)
         self.navigator = Navigator(settings, self.world)
         self._on_solve = on_solve
         self._records: set[Future[None]] = set()
@@ -176,9 +178,10 @@ class PlanningWorker:
             self.navigator.warm = None
         self._sync_route(job.route)
         inp = self.navigator.step_input(job.position, job.velocity, job.others)
-        left = job.deadline - time.perf_counter()
-        if left < inp.budget:
-            inp = replace(inp, budget=max(0.0, left))
+        if job.submitted_s is not None:
+            left = self.budget_s - (time.perf_counter() - job.submitted_s)
+            if left < inp.options.budget_s:
+                inp = replace(inp, options=replace(inp.options, budget_s=max(0.0, left)))
         result = plan_step(inp, time.perf_counter)
         self.navigator.accept(inp, result)
         solve_s = time.perf_counter() - t_start

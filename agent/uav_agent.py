@@ -140,12 +140,14 @@ def recording_path(template: Path, uav_id: str, unix_s: float) -> Path:
     return Path(str(template).replace("{uav_id}", uav_id).replace("{start}", start))
 
 
-def _budget_wall_s(config: AgentConfig, scenario: Scenario) -> float:
-    budget = scenario.planning.budget if config.budget_s is None else config.budget_s
-    if budget > scenario.planning.dt:
+def _budget_s(config: AgentConfig, scenario: Scenario) -> float:
+    """The planner's budget per step [s, wall clock]: the config's or the scenario's
+    budget [s, scenario time] over the time scale."""
+    budget_s = scenario.planning.budget_s if config.budget_s is None else config.budget_s
+    if budget_s > scenario.planning.dt:
         raise AgentConfigError("budget_s", f"must be <= the scenario's dt "
-                                           f"({scenario.planning.dt:g} s), got {budget:g}")
-    return budget / config.time_scale
+                                           f"({scenario.planning.dt:g} s), got {budget_s:g}")
+    return budget_s / config.time_scale
 
 
 class UavAgent:
@@ -163,7 +165,7 @@ class UavAgent:
         self.uav_id = config.uav_id
         self.dim = scenario.dim
         self.dt_wall_s = scenario.planning.dt / config.time_scale
-        self.budget_wall_s = _budget_wall_s(config, scenario)
+        self.budget_s = _budget_s(config, scenario)
         self.horizon = scenario.planning.horizon
         self.notifier = notifier if notifier is not None else SdNotifier(None)
         v = self.vehicle_spec
@@ -274,7 +276,7 @@ class UavAgent:
         self._replan = asyncio.Event()
         stop = stop if stop is not None else asyncio.Event()
         self._open_recorder()
-        self.worker = PlanningWorker(self.scenario, self.uav_id, self.budget_wall_s,
+        self.worker = PlanningWorker(self.scenario, self.uav_id, self.budget_s,
                                      on_solve=self._record_solve if self._recorder else None)
         try:
             # The cost maps first: the leader only counts an agent announced once it can
@@ -710,7 +712,7 @@ class UavAgent:
                                                 unix_now)),
             new_obstacles=tuple(self._pending_obstacles),
             reset_warm=self._reset_warm,
-            deadline=time.perf_counter() + self.budget_wall_s,
+            submitted_s=time.perf_counter(),
             stamp_ns=round(unix_now * 1e9),
         )
         self._pending_obstacles = []
@@ -719,12 +721,12 @@ class UavAgent:
         stamp_ns = job.stamp_ns
         future = worker.submit(job)
         self._inflight = future
-        deadline = min(self.dt_wall_s, self.budget_wall_s * STALL_GRACE)
+        wait_s = min(self.dt_wall_s, self.budget_s * STALL_GRACE)
         try:
-            async with asyncio.timeout(deadline):
+            async with asyncio.timeout(wait_s):
                 outcome = await asyncio.shield(future)
         except TimeoutError:
-            self._overrun(f"step {job.step} not back within {deadline * 1e3:.0f} ms")
+            self._overrun(f"step {job.step} not back within {wait_s * 1e3:.0f} ms")
             future.add_done_callback(self._late_result)
             return
         except (ValueError, RuntimeError, ArithmeticError) as exc:

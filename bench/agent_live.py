@@ -162,7 +162,7 @@ async def _fly(args: argparse.Namespace, work: Path) -> dict:
             "resorts": resorts,
             "cpu_pct": 100.0 * (cpu1[u] - cpu0[u]) / wall,
         }
-    budget_s = scenario.planning.budget / args.time_scale
+    budget_s = scenario.planning.budget_s / args.time_scale
     return {
         "scenario": scenario.name, "uavs": len(specs), "time_scale": args.time_scale,
         "budget_wall_ms": budget_s * 1e3,

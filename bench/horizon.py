@@ -43,9 +43,9 @@ def solve_times(result: MissionResult) -> np.ndarray:
                      if s.solve_time_s is not None])
 
 
-def fly(s: Scenario, *, budget: float | None = None, **overrides: Any) -> MissionResult:
+def fly(s: Scenario, *, budget_s: float | None = None, **overrides: Any) -> MissionResult:
     routes = assign_mission(s).routes()
-    return fly_mission(s, routes, budget=budget, clock=time.perf_counter, **overrides)
+    return fly_mission(s, routes, budget_s=budget_s, clock=time.perf_counter, **overrides)
 
 
 def stats_ms(x: np.ndarray) -> dict[str, float]:
@@ -81,7 +81,7 @@ def fixed_reference(s: Scenario, uav: str, route: list[str]) -> dict[str, Any]:
     length = float(np.sum(np.linalg.norm(np.diff(ma.path(ma.uav_ids.index(uav)), axis=0),
                                          axis=1)))
     t0 = time.perf_counter()
-    fixed = plan_fixed_horizon(fr, fixed_horizon_length(fr, length), time_limit=120.0)
+    fixed = plan_fixed_horizon(fr, fixed_horizon_length(fr, length), time_limit_s=120.0)
     wall = time.perf_counter() - t0
     rh = fly_mission(s, {uav: route})
     rh_time = rh.mission_time
@@ -205,7 +205,7 @@ def main() -> int:
     budgets = (0.05, 0.1, 0.2)
     out["fallback_share"] = {}
     for b in budgets:
-        res = fly(paper, budget=b)
+        res = fly(paper, budget_s=b)
         st = res.statuses()
         n = sum(st.values())
         share = (st["corridor"] + st["brake"]) / n
@@ -223,13 +223,13 @@ def main() -> int:
             **out["terrain_3d"]["solve"]), f"mission {tres.mission_time} s", tres.statuses())
         # The same without terrain floors (every segment exact), at the scenario's budget:
         # solved to optimality these steps take seconds.
-        budget = terrain.planning.budget
-        eres = fly(terrain, budget=budget, terrain_exact_segments=None)
-        out["terrain_3d_exact"] = {"budget_s": budget, "solve": stats_ms(solve_times(eres)),
+        budget_s = terrain.planning.budget_s
+        eres = fly(terrain, budget_s=budget_s, terrain_exact_segments=None)
+        out["terrain_3d_exact"] = {"budget_s": budget_s, "solve": stats_ms(solve_times(eres)),
                                    "statuses": eres.statuses(), "completed": eres.completed,
                                    "mission_time_s": eres.mission_time}
         print("terrain-3d without floors, budget {b:.2f} s: median {median_ms:.1f} ms, "
-              "p95 {p95_ms:.1f} ms".format(b=budget, **out["terrain_3d_exact"]["solve"]),
+              "p95 {p95_ms:.1f} ms".format(b=budget_s, **out["terrain_3d_exact"]["solve"]),
               f"mission {eres.mission_time} s", eres.statuses())
 
     # Fixed-horizon reference on small single-UAV cases (every obstacle known).

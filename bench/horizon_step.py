@@ -72,14 +72,14 @@ def routes_of(sc: Scenario) -> dict[str, list[str]]:
         return {v.id: ids[i::len(sc.vehicles)] for i, v in enumerate(sc.vehicles)}
 
 
-def fly(sc: Scenario, uav: str, route: list[str], budget: float, max_steps: int
+def fly(sc: Scenario, uav: str, route: list[str], budget_s: float, max_steps: int
         ) -> tuple[list[StepInput], list[StepResult], float | None]:
     obs_polys = sc.planning_obstacles()
     obs = ObstacleSet.of(obs_polys)
     floor = sc.floor_z
     v = sc.vehicles[sc.vehicle_index(uav)]
     lim = VehicleLimits.of_vehicle(v, sc.dim)
-    opts = StepOptions.from_scenario(sc)
+    opts = StepOptions.from_scenario(sc, budget_s=budget_s)
     pos = {w.id: np.array(w.position, dtype=np.float64) for w in sc.waypoints}
     maps = {w: cost_map(pos[w], obs_polys, floor) for w in route}
     graph = build_visibility_graph([pos[w] for w in route], obs_polys, floor_z=floor)
@@ -100,7 +100,7 @@ def fly(sc: Scenario, uav: str, route: list[str], budget: float, max_steps: int
             goals += (GoalSpec(pos[w2], maps[w2]),)
             d12 = float(dist[i, i + 1])
         inp = StepInput(p, vel, lim, goals, obs, route_distance=d12, final=final,
-                        floor_z=floor, warm=warm, options=opts, budget=budget)
+                        floor_z=floor, warm=warm, options=opts)
         c0 = time.process_time()
         res = plan_step(inp, clock=time.perf_counter)
         CPU[id(res)] = time.process_time() - c0
@@ -144,7 +144,7 @@ def bench_scenario(path: Path, max_steps: int) -> dict[str, Any]:
     for uav, route in routes.items():
         if not route:
             continue
-        ins, res, t = fly(sc, uav, route, budget=sc.planning.budget, max_steps=max_steps)
+        ins, res, t = fly(sc, uav, route, budget_s=sc.planning.budget_s, max_steps=max_steps)
         flown_in += ins
         flown += res
         missions[uav] = t
@@ -160,7 +160,7 @@ def bench_scenario(path: Path, max_steps: int) -> dict[str, Any]:
 
     budgets = {}
     for b in BUDGETS:
-        rs = resolve(flown_in, budget=b)
+        rs = resolve(flown_in, budget_s=b)
         fallback = sum(r.status in (PlanStatus.CORRIDOR, PlanStatus.BRAKE) for r in rs)
         budgets[f"{int(b * 1e3)}ms"] = {
             "fallback_share": fallback / len(rs),

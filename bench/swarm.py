@@ -84,7 +84,7 @@ def cpu_s(pid: int | None) -> float | None:
     return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
-def solve_figures(path: Path, budget_wall_s: float) -> dict[str, Any]:
+def solve_figures(path: Path, budget_s: float) -> dict[str, Any]:
     if not path.is_file():
         return {"steps": 0, "over_budget": 0, "solve_times_s": []}
     times = []
@@ -96,7 +96,7 @@ def solve_figures(path: Path, budget_wall_s: float) -> dict[str, Any]:
         resort = str(m.payload.get("resort"))
         resorts[resort] = resorts.get(resort, 0) + 1
     return {"steps": len(times),
-            "over_budget": sum(t > OVERRUN_GRACE * budget_wall_s for t in times),
+            "over_budget": sum(t > OVERRUN_GRACE * budget_s for t in times),
             "solve_times_s": times, "resorts": resorts}
 
 
@@ -142,13 +142,13 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
         report = await swarm.finish(offline=offline, plot=False, leader_exit=leader_exit)
         stalls = {u: c.log_text().count("planning stalled") for u, c in swarm.agents.items()}
         scenario = swarm.scenario
-    budget = scenario.planning.budget  # time scale 1: wall = scenario seconds
+    budget_s = scenario.planning.budget_s  # time scale 1: wall = scenario seconds
     cpu: dict[str, float | None] = {}
     for k in pids:
         start, (end, t_end) = cpu0[k], last[k]
         cpu[k] = None if start is None or end is None or t_end <= t0 else \
             100.0 * (end - start) / (t_end - t0)
-    solves = {u: solve_figures(out / f"{u}.mcap", budget) for u in swarm.uav_ids}
+    solves = {u: solve_figures(out / f"{u}.mcap", budget_s) for u in swarm.uav_ids}
     times = [t for s in solves.values() for t in s["solve_times_s"]]
     agent_cpu = [c for u, c in cpu.items() if u in swarm.uav_ids and c is not None]
     missed = (sum(s["over_budget"] for s in solves.values())
@@ -167,7 +167,7 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
         "mission_time_s": report.mission_time_s,
         "offline_mission_time_s": report.offline_mission_time_s,
         "ratio_to_offline": report.ratio,
-        "budget_s": budget,
+        "budget_s": budget_s,
         "steps": len(times),
         "solve_median_ms": statistics.median(times) * 1e3 if times else None,
         "solve_max_ms": max(times) * 1e3 if times else None,

@@ -32,7 +32,7 @@ from planner.scenario import Scenario
 Clock = Callable[[], float]
 
 OFFLINE_BUDGET_S = 30.0
-"""Time limit of each solve offline: a safety stop, not a budget. Offline missions run in
+"""Budget of each solve offline: a safety stop no solve should reach. Offline missions run in
 simulated time, so no solve should be cut short by the wall clock (that would make the
 result depend on the machine)."""
 
@@ -125,7 +125,7 @@ def fly_mission(
     scenario: Scenario,
     routes: Mapping[str, Sequence[str]],
     *,
-    budget: float | None = None,
+    budget_s: float | None = None,
     clock: Clock | None = None,
     on_solve: Callable[[SolveEvent], None] | None = None,
     max_steps: int | None = None,
@@ -133,7 +133,7 @@ def fly_mission(
 ) -> MissionResult:
     """Fly every UAV of ``scenario`` along ``routes`` (UAV id → waypoint ids) in closed loop.
 
-    ``budget`` [s] is each solve's wall-clock limit (default: a safety stop of
+    ``budget_s`` [s] is each solve's wall-clock budget (default: a safety stop of
     :data:`OFFLINE_BUDGET_S`, so that results do not depend on the machine);
     ``clock`` only measures solve times; ``on_solve`` sees every solve.
     """
@@ -141,7 +141,6 @@ def fly_mission(
     n_max = scenario.planning.max_steps if max_steps is None else max_steps
     world = WorldMap.of_scenario(scenario)
     unknown = [o for o in scenario.enlarged_obstacles() if not o.known]
-    solve_budget = OFFLINE_BUDGET_S if budget is None else budget
 
     navs: dict[str, Navigator] = {}
     flights: dict[str, Flight] = {}
@@ -149,8 +148,9 @@ def fly_mission(
     plans: dict[str, FloatArray] = {}
     for vehicle in scenario.vehicles:
         route = tuple(routes.get(vehicle.id, ()))
-        settings = NavigatorSettings.of_scenario(scenario, vehicle.id, budget=solve_budget,
-                                                 **option_overrides)
+        settings = NavigatorSettings.of_scenario(
+            scenario, vehicle.id,
+            budget_s=OFFLINE_BUDGET_S if budget_s is None else budget_s, **option_overrides)
         navs[vehicle.id] = Navigator(settings, world, route)
         p0 = np.array(vehicle.start, dtype=np.float64)
         v0 = np.zeros(scenario.dim)

@@ -167,23 +167,23 @@ def resample_plan(positions: ArrayLike, plan_t0: float, dt: float, t_now: float,
 
 @dataclass(frozen=True)
 class NavigatorSettings:
-    """What a navigator needs besides its route: limits, step options, separation, budget."""
+    """What a navigator needs besides its route: limits, step options (the budget
+    ``options.budget_s`` included), separation, floor."""
 
     limits: VehicleLimits
     options: StepOptions
     d_sep: float = 0.0
-    budget: float = 0.5
     floor_z: float | None = None
 
     @classmethod
-    def of_scenario(cls, scenario: Scenario, uav_id: str, *, budget: float | None = None,
-                    **option_overrides: object) -> NavigatorSettings:
+    def of_scenario(cls, scenario: Scenario, uav_id: str, **option_overrides: object
+                    ) -> NavigatorSettings:
+        """The scenario's settings for ``uav_id``; ``option_overrides`` (e.g. ``budget_s``)
+        replace step options."""
         v = scenario.vehicles[scenario.vehicle_index(uav_id)]
         return cls(VehicleLimits.of_vehicle(v, scenario.dim),
                    StepOptions.from_scenario(scenario, **option_overrides),
-                   scenario.min_separation,
-                   scenario.planning.budget if budget is None else budget,
-                   scenario.floor_z)
+                   scenario.min_separation, scenario.floor_z)
 
 
 class Navigator:
@@ -233,7 +233,6 @@ class Navigator:
             limits=s.limits, goals=tuple(goals), obstacles=self.world.obstacle_set,
             route_distance=route_distance, final=len(self._route) == 1, floor_z=s.floor_z,
             others=tuple(others), d_sep=s.d_sep, warm=warm, options=s.options,
-            budget=s.budget,
         )
 
     def accept(self, inp: StepInput, result: StepResult) -> None:

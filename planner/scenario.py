@@ -13,8 +13,8 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
-from dataclasses import dataclass, field
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -31,16 +31,19 @@ from planner.fields import (
     as_list,
     as_str,
     as_vector,
-    int_at_least,
     is_valid_id,
     join,
     non_negative,
     positive,
 )
 from planner.geometry import GeometryError, Polytope, box, polytope
+from planner.horizon.types import StepOptions, StepSettingError
+from planner.settings import SettingError, check, setting, spec_of
 
 __all__ = [
+    "STEP_KEYS",
     "AssignmentSettings",
+    "PlanningError",
     "PlanningSettings",
     "Scenario",
     "ScenarioError",
@@ -78,42 +81,71 @@ class Waypoint:
     """ENU [m]."""
 
 
+STEP_KEYS: dict[str, str] = {
+    "dt": "dt", "horizon": "horizon", "budget": "budget_s", "speed_sides": "speed_sides",
+    "accel_sides": "accel_sides", "line_of_sight_tests": "line_of_sight_tests",
+    "line_of_sight_terrain": "line_of_sight_terrain",
+    "waypoint_tolerance": "waypoint_tolerance", "smoothing": "smoothing",
+    "search_tube": "search_tube", "terrain_exact_segments": "terrain_exact_segments",
+}
+"""The step settings a scenario's ``planning`` section may set: file key → field of
+:class:`planner.horizon.StepOptions`, where each is declared (unit, range, default)."""
+
+_FILE_KEY = {field_name: key for key, field_name in STEP_KEYS.items()}
+
+
+class PlanningError(SettingError):
+    """A planning setting that breaks a rule between settings (``planning.<name>``)."""
+
+
+def _planning_error(name: str, reason: str) -> PlanningError:
+    return PlanningError(name, reason, "planning.")
+
+
 @dataclass(frozen=True)
 class PlanningSettings:
-    """Receding-horizon settings (formulation.md §3)."""
+    """Receding-horizon settings (formulation.md §3): the step's, and the mission's own.
 
-    dt: float = 1.0
-    """Step Δt [s], > 0."""
-    horizon: int = 10
-    """Planning horizon N [steps], >= 1."""
-    execution_horizon: int = 1
+    The step settings (Δt, N, the budget, polygon sides, ...) are declared once, with
+    unit, range and default, in :class:`~planner.horizon.StepOptions`; ``dt``,
+    ``horizon`` and ``budget_s`` read them. Validated when built: the budget must fit in
+    a step, N_E in the horizon.
+    """
+
+    step: StepOptions = field(default_factory=StepOptions)
+    """The step settings the file gives (:data:`STEP_KEYS`), defaults for the rest."""
+    execution_horizon: int = setting(1, unit="steps", lo=1)
     """Execution horizon N_E [steps], 1 … N."""
-    budget: float = 0.5
-    """Wall-clock budget per step [s], > 0 and <= dt."""
-    speed_sides: int = 16
-    """Sides n of the inscribed speed polygon (2D) or of the sphere grid (3D), >= 4."""
-    accel_sides: int = 16
-    """Sides n of the inscribed acceleration polygon, >= 4."""
-    line_of_sight_tests: int = 4
-    """N_test: pieces of the terminal line-of-sight segment, >= 1."""
-    waypoint_tolerance: float = 1.0
-    """ε: a waypoint counts as reached within this ∞-norm distance [m], > 0."""
-    smoothing: float = 1e-3
-    """ρ: weight of Σ|a|₁ in the objective [s³/m], >= 0."""
-    altitude_reference: float | None = None
-    """z_ref of the altitude penalty [m]; the terrain floor (or 0) when unset."""
-    max_steps: int = 2000
+    max_steps: int = setting(2000, unit="steps", lo=1)
     """Safety cap on steps per UAV in an offline mission, >= 1."""
-    line_of_sight_terrain: bool = True
-    """Check the terminal line of sight against terrain boxes too (see
-    ``StepOptions.line_of_sight_terrain``)."""
-    search_tube: float | None = None
-    """Half-width [m] at step N of the box around the previous plan that each new plan
-    stays in (see ``StepOptions.search_tube``), > 0; None: the whole reachable box."""
-    terrain_exact_segments: int | None = None
-    """3D: segments of each plan that avoid every terrain box exactly, >= 1; later ones
-    keep above the terrain under them (see ``StepOptions.terrain_exact_segments``).
-    None: every segment exact."""
+    altitude_reference: float | None = setting(None, unit="m", kind=float)
+    """z_ref of the altitude penalty [m] (3D); the terrain floor (or 0) when unset."""
+
+    def __post_init__(self) -> None:
+        check(self, _planning_error)
+        if self.execution_horizon > self.horizon:
+            raise _planning_error("execution_horizon", f"must be <= horizon ({self.horizon}), "
+                                                       f"got {self.execution_horizon}")
+        if not self.budget_s > 0.0:
+            raise _planning_error("budget_s", f"must be > 0, got {self.budget_s:g}")
+        if self.budget_s > self.dt:
+            raise _planning_error("budget_s", f"must be <= dt ({self.dt:g} s), "
+                                              f"got {self.budget_s:g}")
+
+    @property
+    def dt(self) -> float:
+        """Δt [s] (``step.dt``)."""
+        return self.step.dt
+
+    @property
+    def horizon(self) -> int:
+        """N [steps] (``step.horizon``)."""
+        return self.step.horizon
+
+    @property
+    def budget_s(self) -> float:
+        """Wall-clock budget per step [s, scenario time], > 0 and <= Δt (``step.budget_s``)."""
+        return self.step.budget_s
 
 
 @dataclass(frozen=True)
@@ -264,45 +296,38 @@ def scenario_from_dict(
 
 
 def _planning(f: Fields, dim: int) -> PlanningSettings:
-    d = PlanningSettings()
-    dt = positive(f.get("dt", as_float, d.dt), f.at("dt"))
-    horizon = int_at_least(f.get("horizon", as_int, d.horizon), 1, f.at("horizon"))
-    n_e = int_at_least(
-        f.get("execution_horizon", as_int, d.execution_horizon), 1, f.at("execution_horizon")
-    )
-    if n_e > horizon:
-        raise ScenarioError(f.at("execution_horizon"), f"must be <= horizon ({horizon}), got {n_e}")
-    budget = positive(f.get("budget", as_float, min(d.budget, dt)), f.at("budget"))
-    if budget > dt:
-        raise ScenarioError(f.at("budget"), f"must be <= dt ({dt:g} s), got {budget:g}")
-    speed_sides = int_at_least(f.get("speed_sides", as_int, d.speed_sides), 4, f.at("speed_sides"))
-    accel_sides = int_at_least(f.get("accel_sides", as_int, d.accel_sides), 4, f.at("accel_sides"))
-    n_test = int_at_least(
-        f.get("line_of_sight_tests", as_int, d.line_of_sight_tests), 1,
-        f.at("line_of_sight_tests"),
-    )
-    tol = positive(f.get("waypoint_tolerance", as_float, d.waypoint_tolerance),
-                   f.at("waypoint_tolerance"))
-    rho = non_negative(f.get("smoothing", as_float, d.smoothing), f.at("smoothing"))
-    z_ref = f.get("altitude_reference", as_float, None)
-    if z_ref is not None and dim != 3:
+    """The ``planning`` section: types here, ranges where each setting is declared."""
+    convert: dict[type, Callable[[Any, str], Any]] = {float: as_float, int: as_int,
+                                                      bool: as_bool}
+    step: dict[str, Any] = {}
+    for key, name in STEP_KEYS.items():
+        spec = spec_of(StepOptions, name)
+        assert spec is not None
+        if f.has(key):
+            step[name] = f.get(key, convert[spec.kind])
+    for key in ("line_of_sight_terrain", "terrain_exact_segments"):
+        if dim != 3 and f.has(key) and (key != "line_of_sight_terrain" or not step[key]):
+            raise ScenarioError(f.at(key), "only allowed when dimensions is 3")
+    own: dict[str, Any] = {}
+    for key, kind in (("execution_horizon", as_int), ("max_steps", as_int),
+                      ("altitude_reference", as_float)):
+        if f.has(key):
+            own[key] = f.get(key, kind)
+    if "altitude_reference" in own and dim != 3:
         raise ScenarioError(f.at("altitude_reference"), "only allowed when dimensions is 3")
-    max_steps = int_at_least(f.get("max_steps", as_int, d.max_steps), 1, f.at("max_steps"))
-    los_terrain = f.get("line_of_sight_terrain", as_bool, d.line_of_sight_terrain)
-    if not los_terrain and dim != 3:
-        raise ScenarioError(f.at("line_of_sight_terrain"), "only allowed when dimensions is 3")
-    tube = f.get("search_tube", as_float, None)
-    if tube is not None:
-        tube = positive(tube, f.at("search_tube"))
-    exact = f.get("terrain_exact_segments", as_int, None)
-    if exact is not None:
-        if dim != 3:
-            raise ScenarioError(f.at("terrain_exact_segments"),
-                                "only allowed when dimensions is 3")
-        exact = int_at_least(exact, 1, f.at("terrain_exact_segments"))
     f.done()
-    return PlanningSettings(dt, horizon, n_e, budget, speed_sides, accel_sides, n_test, tol,
-                            rho, z_ref, max_steps, los_terrain, tube, exact)
+    try:
+        options = StepOptions(**step)
+        if "budget_s" not in step:  # the default budget, but never more than a step
+            options = replace(options, budget_s=min(options.budget_s, options.dt))
+        if dim == 3:
+            for name in ("speed_sides", "accel_sides"):
+                if getattr(options, name) % 2:
+                    raise StepSettingError(name, "must be even in 3D, got "
+                                                 f"{getattr(options, name)}")
+        return PlanningSettings(options, **own)
+    except SettingError as exc:
+        raise ScenarioError(f.at(_FILE_KEY.get(exc.name, exc.name)), exc.reason) from None
 
 
 _METHODS = ("auto", "enumeration", "scalable")

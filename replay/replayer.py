@@ -20,7 +20,7 @@ import multiprocessing
 import time
 from collections.abc import Callable, Iterator
 from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from pathlib import Path
 from typing import Any
 
@@ -33,7 +33,7 @@ from replay.reader import Recording
 from replay.solve_log import TOPIC_COSTMAP, TOPIC_OBSTACLES, TOPIC_SOLVE, expand_input
 
 UNLIMITED_BUDGET_S = 60.0
-"""Time limit of a re-solve that must not be cut short by the clock."""
+"""Budget of a re-solve that must not be cut short by the clock [s]."""
 
 OBJECTIVE_TOL = 1e-6
 """Relative slack when comparing an incumbent with its unlimited re-solve."""
@@ -203,10 +203,8 @@ def check_solve(solve: RecordedSolve, clock: Callable[[], float] | None = None) 
     return Verdict(solve, True, "fallback-checked", f"re-solve {again_res.status.value}", wall)
 
 
-def _with_budget(inp: StepInput, budget: float) -> StepInput:
-    d = inp.to_dict()
-    d["budget"] = budget
-    return StepInput.from_dict(d)
+def _with_budget(inp: StepInput, budget_s: float) -> StepInput:
+    return replace(inp, options=replace(inp.options, budget_s=budget_s))
 
 
 def _check_timed(solve: RecordedSolve) -> Verdict:

@@ -5,7 +5,7 @@ from __future__ import annotations
 import math
 import time
 from collections.abc import Callable
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any
 
@@ -162,8 +162,9 @@ class _Flier:
         """Steps flown; step k starts at :meth:`step_time` (k)."""
         self.dim = inp.dim
         self.limits = inp.limits
-        settings = NavigatorSettings(inp.limits, inp.options, inp.d_sep, UNLIMITED_BUDGET_S,
-                                     inp.floor_z)
+        settings = NavigatorSettings(inp.limits,
+                                     replace(inp.options, budget_s=UNLIMITED_BUDGET_S),
+                                     inp.d_sep, inp.floor_z)
         self.world = RecordedWorld(spec, inp.obstacles, maps, 0)
         self.nav = Navigator(settings, self.world, _initial_route(uav, spec))
         self.applied_routes = sum(1 for t, _ in uav.routes if t <= self.t0 + TIME_EPS_S)

@@ -39,7 +39,9 @@ from planner.scenario import Scenario
 from replay import foxglove
 from replay.recorder import Recorder
 
-FORMAT_VERSION = 1
+FORMAT_VERSION = 2
+"""Version of the solve messages. 2: the budget is a step option (``options.budget_s``);
+1 had it beside the options as ``budget`` (:func:`upgrade_input` reads both)."""
 
 TOPIC_SOLVE = "/skein/solve"
 TOPIC_OBSTACLES = "/skein/obstacles"
@@ -136,10 +138,23 @@ def compact_input(inp: StepInput, obstacles_id: str) -> dict[str, Any]:
     return d
 
 
+def upgrade_input(d: Mapping[str, Any]) -> dict[str, Any]:
+    """A recorded input in the current layout: the one place where old keys are mapped.
+
+    Format 1 (before the budget became a step option): ``{"budget": b, "options": {...}}``
+    becomes ``{"options": {..., "budget_s": b}}``.
+    """
+    out = dict(d)
+    if "budget" in out:
+        out["options"] = {**out["options"], "budget_s": out.pop("budget")}
+    return out
+
+
 def expand_input(d: Mapping[str, Any], obstacles: Mapping[str, Any],
                  cost_maps: Mapping[str, Mapping[str, Any]]) -> StepInput:
-    """Rebuild the exact :class:`StepInput` of a recorded solve (inverse of compact_input)."""
-    full = dict(d)
+    """Rebuild the exact :class:`StepInput` of a recorded solve (inverse of compact_input);
+    older layouts are upgraded first (:func:`upgrade_input`)."""
+    full = upgrade_input(d)
     full["obstacles"] = {"polytopes": obstacles["polytopes"]}
     full.pop("obstacles_digest", None)
     full["goals"] = [{**g, "cost_map": cost_maps[g["cost_map"].get("key", g["cost_map"]["digest"])]}

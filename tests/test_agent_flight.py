@@ -159,7 +159,7 @@ def test_agent_flies_its_assignment_deconflicts_and_holds(tmp_path) -> None:
         print(f"\nvehicle-measured largest setpoint gap {stats.max_offboard_gap_s * 1e3:.0f} ms; "
               f"agent-side {c.max_setpoint_gap_s * 1e3:.0f} ms; solves median "
               f"{statistics.median(c.solve_times_s) * 1e3:.0f} ms, max "
-              f"{max(c.solve_times_s) * 1e3:.0f} ms (budget {agent.budget_wall_s * 1e3:.0f} ms); "
+              f"{max(c.solve_times_s) * 1e3:.0f} ms (budget {agent.budget_s * 1e3:.0f} ms); "
               f"mission {(t_done - t_assigned) * TIME_SCALE:.1f} s scenario time; "
               f"{c.fallbacks}/{c.plan_steps} fallbacks")
         # Loose bounds, half PX4's offboard-loss timeout: the 150 ms target is measured on a
@@ -173,8 +173,8 @@ def test_agent_flies_its_assignment_deconflicts_and_holds(tmp_path) -> None:
         assert any(o["id"] == "uav2" for s in solves for o in s["input"]["others"])
         assert all(s["uav_id"] == "uav1" for s in solves)
         # time_scale 5: each solve was given the wall budget, budget / 5
-        assert max(s["input"]["budget"] for s in solves) <= agent.budget_wall_s + 1e-12
-        assert agent.budget_wall_s == pytest.approx(f.scenario.planning.budget / TIME_SCALE)
+        assert max(s["input"]["options"]["budget_s"] for s in solves) <= agent.budget_s + 1e-12
+        assert agent.budget_s == pytest.approx(f.scenario.planning.budget_s / TIME_SCALE)
         assert [m.payload["waypoint_id"] for m in read_messages(recording, "/skein/visit")] \
             == ["wp1", "wp2", "wp3"]
 

@@ -116,7 +116,7 @@ def test_agent_checks_its_config_against_the_scenario(tmp_path) -> None:
         UavAgent(config_from_dict(dict(GOOD, budget_s=2.0)), scenario)
     agent = UavAgent(config_from_dict(dict(GOOD, time_scale=4.0)), scenario)
     assert agent.dt_wall_s == pytest.approx(0.25)
-    assert agent.budget_wall_s == pytest.approx(0.125)  # the wall budget goes to plan_step
+    assert agent.budget_s == pytest.approx(0.125)  # the wall budget goes to plan_step
 
 
 # ---- setpoints ---------------------------------------------------------------------

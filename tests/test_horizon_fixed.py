@@ -55,7 +55,7 @@ def test_fixed_horizon_visits_in_order_around_obstacles() -> None:
     route = FixedRoute(np.zeros(2), np.zeros(2), wps, LIM, obs)
     length = path_distance(np.zeros(2), wps[0], obs.polytopes) + path_distance(
         wps[0], wps[1], obs.polytopes)
-    res = plan_fixed_horizon(route, fixed_horizon_length(route, length), time_limit=60.0)
+    res = plan_fixed_horizon(route, fixed_horizon_length(route, length), time_limit_s=60.0)
     assert res.solved
     assert 0 < res.reach_steps[0] < res.reach_steps[1]
     assert np.max(np.abs(res.positions[res.reach_steps[0]] - wps[0])) <= 1.0 + 1e-6
@@ -74,7 +74,7 @@ def test_receding_horizon_is_close_to_the_fixed_horizon_optimum() -> None:
     opts = StepOptions()
     route = FixedRoute(np.array([0.0, 2.0]), np.zeros(2), goal[None, :], LIM, obs, options=opts)
     length = path_distance(route.position, goal, obs.polytopes)
-    ref = plan_fixed_horizon(route, fixed_horizon_length(route, length), time_limit=60.0)
+    ref = plan_fixed_horizon(route, fixed_horizon_length(route, length), time_limit_s=60.0)
     assert ref.solved
     flight = fly([goal], route.position, LIM, obs, opts)
     assert flight.reached

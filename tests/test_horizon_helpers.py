@@ -9,7 +9,7 @@ from __future__ import annotations
 
 import hashlib
 from collections.abc import Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from functools import lru_cache
 from pathlib import Path
 
@@ -87,7 +87,7 @@ class Flight:
 
 def fly(route: Sequence[np.ndarray], start: np.ndarray, limits: VehicleLimits,
         obstacles: ObstacleSet, options: StepOptions, *, floor_z: float | None = None,
-        max_steps: int = 200, budget: float = 30.0,
+        max_steps: int = 200, budget_s: float = 30.0,
         others: tuple[OtherPlan, ...] = (), d_sep: float = 0.0) -> Flight:
     """Fly ``route`` against the point-mass model, replanning every step with warm starts."""
     obs_list = obstacles.polytopes
@@ -107,7 +107,7 @@ def fly(route: Sequence[np.ndarray], start: np.ndarray, limits: VehicleLimits,
         inp = StepInput(p, v, limits, goals, obstacles,
                         route_distance=0.0 if final else dists[i], final=final,
                         floor_z=floor_z, others=others, d_sep=d_sep, warm=warm,
-                        options=options, budget=budget)
+                        options=replace(options, budget_s=budget_s))
         res = plan_step(inp)
         flight.inputs.append(inp)
         flight.results.append(res)

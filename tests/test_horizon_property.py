@@ -96,7 +96,7 @@ def test_any_2d_state_gives_a_safe_setpoint(x: float, y: float, speed: float, he
         others = (OtherPlan("other", q),)
     inp = StepInput(p0, v0, LIM2, goals[:1] if final else goals, obs,
                     route_distance=0.0 if final else d12, final=final, others=others,
-                    d_sep=4.0, options=StepOptions(), budget=budget)
+                    d_sep=4.0, options=StepOptions(budget_s=budget))
     _check(plan_step(inp), inp, LIM2)
 
 
@@ -113,8 +113,8 @@ def test_any_3d_state_gives_a_safe_setpoint(x: float, y: float, z: float, speed:
     v0 = np.append(speed * LIM3.v_max * _unit(heading), climb * 2.5)
     inp = StepInput(p0, v0, LIM3, (goal,), obs, final=True, floor_z=2.0,
                     options=StepOptions(speed_sides=8, accel_sides=8, altitude_weight=0.05,
-                                        altitude_reference=2.0, waypoint_tolerance=1.5),
-                    budget=budget)
+                                        altitude_reference=2.0, waypoint_tolerance=1.5,
+                                        budget_s=budget))
     res = plan_step(inp)
     _check(res, inp, LIM3)
     if res.status in (PlanStatus.OPTIMAL, PlanStatus.INCUMBENT) and z >= 2.0:

@@ -5,6 +5,7 @@ from __future__ import annotations
 import itertools
 import json
 import math
+from dataclasses import replace
 
 import numpy as np
 import pytest
@@ -37,7 +38,9 @@ FREE = ObstacleSet(())
 
 def StepInput(*args: object, **kw: object) -> _StepInput:
     """A step input with a budget no solve here reaches: results must not depend on load."""
-    kw.setdefault("budget", 30.0)
+    options = kw.get("options", StepOptions())
+    assert isinstance(options, StepOptions)
+    kw["options"] = replace(options, budget_s=30.0)
     return _StepInput(*args, **kw)
 
 
@@ -183,7 +186,7 @@ def test_same_input_twice_gives_bit_identical_output() -> None:
                     (GoalSpec(w1, cost_map(w1, obs.polytopes)),
                      GoalSpec(w2, cost_map(w2, obs.polytopes))), obs,
                     route_distance=path_distance(w1, w2, obs.polytopes),
-                    options=StepOptions.from_scenario(sc), budget=30.0)
+                    options=StepOptions.from_scenario(sc, budget_s=30.0))
     a = plan_step(inp).to_dict(include_timings=False)
     b = plan_step(inp).to_dict(include_timings=False)
     assert json.dumps(a) == json.dumps(b)
@@ -198,15 +201,14 @@ def test_warm_start_is_accepted_by_highs() -> None:
     flight = fly([wps["wp8"], wps["wp4"]], np.array(v.start), lim, obs, opts, max_steps=12)
     accepted = 0
     for inp, res in zip(flight.inputs[1:], flight.results[1:], strict=True):
-        zero = plan_step(_StepInput.from_dict({**inp.to_dict(), "budget": 0.0}))
+        zero = plan_step(replace(inp, options=replace(inp.options, budget_s=0.0)))
         if zero.status == PlanStatus.INCUMBENT:
             accepted += 1
             # The start is the shifted previous plan: close to optimal, never better.
             assert zero.objective >= res.objective - 1e-6
             assert zero.objective <= res.objective + 1.0
-        cold = plan_step(_StepInput.from_dict({**inp.to_dict(), "budget": 0.0, "warm": None,
-                                              "options": {**inp.options.to_dict(),
-                                                          "use_warm_start": False}}))
+        cold = plan_step(replace(inp, warm=None, options=replace(
+            inp.options, budget_s=0.0, use_warm_start=False)))
         assert cold.status in (PlanStatus.CORRIDOR, PlanStatus.BRAKE)
     assert accepted >= len(flight.inputs) - 2
 

@@ -37,7 +37,7 @@ def hill_inputs(steps: int, **overrides: object) -> list[StepInput]:
     """The first ``steps`` inputs of paper-3d-hill flown on its own plans (warm started)."""
     s = load_scenario(EXAMPLES / "paper-3d-hill.yaml")
     world = WorldMap.of_scenario(s)
-    nav = Navigator(NavigatorSettings.of_scenario(s, "uav1", budget=30.0, **overrides), world,
+    nav = Navigator(NavigatorSettings.of_scenario(s, "uav1", budget_s=30.0, **overrides), world,
                     ["goal"])
     p = np.array(s.vehicles[0].start, dtype=np.float64)
     v = np.zeros(3)

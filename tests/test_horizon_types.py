@@ -36,7 +36,7 @@ def _input() -> StepInput:
     other = OtherPlan("uav9", np.column_stack([np.linspace(0, 9, 11), np.full(11, 30.0)]))
     return StepInput(np.array([0.1, 0.2]), np.array([1.0 / 3.0, 0.0]), VehicleLimits(5.0, 2.5),
                      goals, obs, route_distance=28.3, others=(other,), d_sep=4.0,
-                     options=StepOptions(mip_rel_gap=1e-4), budget=30.0)
+                     options=StepOptions(mip_rel_gap=1e-4, budget_s=30.0))
 
 
 def _json_roundtrip(d: dict) -> dict:
@@ -86,7 +86,6 @@ def test_infinite_values_survive_json() -> None:
 @pytest.mark.parametrize("bad", [
     dict(position=np.array([np.nan, 0.0])),
     dict(velocity=np.array([0.0, 0.0, 0.0])),
-    dict(budget=-1.0),
     dict(d_sep=math.inf),
     dict(final=True),  # two goals but final
 ])
@@ -94,7 +93,7 @@ def test_malformed_inputs_are_rejected(bad: dict) -> None:
     base = _input()
     kw = dict(position=base.position, velocity=base.velocity, limits=base.limits,
               goals=base.goals, obstacles=base.obstacles, route_distance=1.0,
-              options=base.options, budget=0.5)
+              options=base.options)
     kw.update(bad)
     with pytest.raises(StepInputError):
         StepInput(**kw)

@@ -20,7 +20,7 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="record every solve to an MCAP file")
     p.add_argument("--altitude-weight", type=float, metavar="ALPHA",
                    help="override the scenario's altitude weight (3D) [s/m per step]")
-    p.add_argument("--budget", type=float, metavar="S",
+    p.add_argument("--budget", dest="budget_s", type=float, metavar="S",
                    help="wall-clock limit per solve [s]; by default solves are not cut short, "
                         "so the result does not depend on the machine")
     p.add_argument("--timings", action="store_true",
@@ -36,8 +36,8 @@ def run(args: argparse.Namespace) -> int:
     scenario = load_scenario(args.scenario)
     if args.altitude_weight is not None and not args.altitude_weight >= 0:
         raise ScenarioError("--altitude-weight", f"must be >= 0, got {args.altitude_weight:g}")
-    if args.budget is not None and not args.budget > 0:
-        raise ScenarioError("--budget", f"must be > 0, got {args.budget:g}")
+    if args.budget_s is not None and not args.budget_s > 0:
+        raise ScenarioError("--budget", f"must be > 0, got {args.budget_s:g}")
     overrides = {}
     if args.altitude_weight is not None:
         overrides["altitude_weight"] = args.altitude_weight
@@ -55,7 +55,7 @@ def run(args: argparse.Namespace) -> int:
         on_solve = recorder.solve
     t1 = time.perf_counter()
     try:
-        result = fly_mission(scenario, ma.routes(), budget=args.budget,
+        result = fly_mission(scenario, ma.routes(), budget_s=args.budget_s,
                              clock=time.perf_counter if args.timings or args.record else None,
                              on_solve=on_solve, **overrides)
         if recorder is not None:

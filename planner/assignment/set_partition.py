@@ -35,7 +35,7 @@ import scipy.sparse as sp
 from planner.assignment.columns import Columns
 from planner.assignment.mask_search import least_total_search
 from planner.assignment.problem import AssignmentInputError, InfeasibleError
-from planner.highs import MilpOutcome, solve_milp
+from planner.highs import MilpRun, MilpStatus, solve_milp
 
 #: Relative tolerance on times when comparing columns with a threshold.
 _RTOL = 1e-9
@@ -147,7 +147,7 @@ def _min_makespan(
             return best, t_best, True, run_time, largest
         out = _cover_milp(uav, mask, n, m, np.zeros(uav.size), seed, time_limit_s)
         run_time += out.run_time_s
-        if out.status == "infeasible":
+        if out.status is MilpStatus.INFEASIBLE:
             return best, t_best, True, run_time, largest
         if out.x is None:
             break
@@ -243,12 +243,12 @@ def feasible_partition(
             seed=seed, time_limit_s=time_limit_s,
         )
     if out.x is None:
-        if out.status == "infeasible":
+        if out.status is MilpStatus.INFEASIBLE:
             raise InfeasibleError(
                 "assignment: no split of the waypoints between the UAVs keeps every "
                 "UAV's flight time within its endurance"
             )
-        raise InfeasibleError(f"assignment: HiGHS found no feasible split ({out.status})")
+        raise InfeasibleError(f"assignment: HiGHS found no feasible split ({out.highs_status})")
     return tuple(_shortcut(_picked(out, uav, mask), m))
 
 
@@ -311,7 +311,7 @@ def _solve_weighted(
         presolve=False,
     )
     if out.x is None:
-        if out.status == "infeasible":
+        if out.status is MilpStatus.INFEASIBLE:
             raise InfeasibleError("assignment: no feasible split of the waypoints")
         return PartitionSolution(
             tuple(start), "feasible", max(t_floor, waypoint_bound(columns)), k,
@@ -320,7 +320,7 @@ def _solve_weighted(
     chosen = _shortcut(_picked(out, uav, mask), m)
     if _objective(columns, chosen) > upper:
         chosen = list(start)
-    proven = out.status == "optimal"
+    proven = out.status is MilpStatus.OPTIMAL
     return PartitionSolution(
         masks=tuple(chosen),
         status="optimal" if proven else "feasible",
@@ -362,7 +362,7 @@ def _cover_milp(
     seed: int,
     time_limit_s: float,
     start: np.ndarray | None = None,
-) -> MilpOutcome:
+) -> MilpRun:
     """Eq. 6 as >= 1 and eq. 7 as <= 1 (a UAV may take no column: it stays home)."""
     bits = ((mask[:, None] >> np.arange(n)) & 1).astype(bool)
     a = _matrix(bits, uav, n, m, cost_rows=None)
@@ -402,7 +402,7 @@ def _matrix(
     )
 
 
-def _picked(out: MilpOutcome, uav: np.ndarray, mask: np.ndarray) -> list[tuple[int, int]]:
+def _picked(out: MilpRun, uav: np.ndarray, mask: np.ndarray) -> list[tuple[int, int]]:
     assert out.x is not None
     picked = np.nonzero(out.x[: uav.size] > 0.5)[0]
     return [(int(uav[j]), int(mask[j])) for j in picked]

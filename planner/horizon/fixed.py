@@ -29,9 +29,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.geometry import EPS
+from planner.highs import run_highs
 from planner.horizon.model import KIND_TRAJ, add_motion, obstacle_batch, separation
 from planner.horizon.reach import big_m_to, reach_boxes, steps_near
-from planner.horizon.solver import run_highs
 from planner.horizon.sparse import INF, SparseBuilder, full
 from planner.horizon.types import (
     MilpSize,
@@ -147,7 +147,7 @@ def fixed_horizon_length(route: FixedRoute, path_length: float, slack: float = 1
     return math.ceil(slack * t / route.options.dt) + 2
 
 
-def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 60.0
+def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float = 60.0
                        ) -> FixedResult:
     """Solve the route's fixed-horizon MILP with ``horizon`` steps (see the module doc)."""
     o = route.options
@@ -238,12 +238,12 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
             return failed("infeasible")
     milp = B.assemble()
     size = MilpSize(milp.n_cols, int(milp.integer.sum()), milp.n_rows, int(milp.matrix.nnz))
-    run = run_highs(milp, time_limit=time_limit, mip_rel_gap=o.mip_rel_gap, seed=o.seed)
+    run = run_highs(milp, time_limit_s=time_limit_s, mip_rel_gap=o.mip_rel_gap, seed=o.seed)
     if run.x is None:
-        status = "infeasible" if run.status == "Infeasible" else run.status
+        status = "infeasible" if run.infeasible else run.highs_status
         res = failed(status)
         return FixedResult(res.status, None, res.reach_steps, empty, empty, np.zeros((n, d)),
-                           h, n, None, None, run.nodes, run.run_time, size)
+                           h, n, None, None, run.nodes, run.run_time_s, size)
     x = run.x
     pos = np.vstack([p0, x[P[1:]]])
     vel = np.vstack([v0, x[V[1:]]])
@@ -254,5 +254,5 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
         steps[j] = int(kk[np.argmax(x[g[j, kk]])])
     return FixedResult(
         "optimal" if run.optimal else "incumbent", float(steps[-1] * h), steps, pos, vel, acc,
-        h, n, run.gap, run.objective, run.nodes, run.run_time, size,
+        h, n, run.gap, run.objective, run.nodes, run.run_time_s, size,
     )

@@ -8,11 +8,11 @@ the CSC matrix once at the end.
 
 from __future__ import annotations
 
-from dataclasses import dataclass
-
 import numpy as np
 import scipy.sparse as sp
 from numpy.typing import ArrayLike, NDArray
+
+from planner.highs import Assembled as Assembled  # the MILP form HiGHS takes
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -26,28 +26,6 @@ def full(shape: tuple[int, ...], value: ArrayLike, dtype: type = np.float64) -> 
     out: NDArray = np.empty(shape, dtype=dtype)
     out[...] = value
     return out
-
-
-@dataclass
-class Assembled:
-    """A MILP in the form HiGHS takes: min ``cost x + offset``, rows and bounds."""
-
-    cost: FloatArray
-    col_lo: FloatArray
-    col_hi: FloatArray
-    integer: NDArray[np.bool_]
-    offset: float
-    matrix: sp.csc_matrix
-    row_lo: FloatArray
-    row_hi: FloatArray
-
-    @property
-    def n_cols(self) -> int:
-        return int(self.cost.shape[0])
-
-    @property
-    def n_rows(self) -> int:
-        return int(self.row_lo.shape[0])
 
 
 class SparseBuilder:

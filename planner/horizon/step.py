@@ -8,7 +8,7 @@ limit): call it once per ``Δt`` with the measured state and the previous result
 Order of resort (architecture.md):
 
 1. HiGHS on the step MILP (:mod:`planner.horizon.model`), with the shifted previous
-   solution as MIP start, time limit = budget less build time. Solved to its gap:
+   solution as MIP start, time limit = ``options.budget_s`` less build time. Solved to its gap:
    ``OPTIMAL``; stopped at the limit with a solution: ``INCUMBENT``. With terrain
    floors (:mod:`planner.horizon.floors`), a model HiGHS proves infeasible is built
    and solved again without them, in what is left of the budget.
@@ -29,6 +29,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.geometry import EPS
+from planner.highs import MilpRun, run_highs
 from planner.horizon.brake import brake_plan, sanitise_setpoint
 from planner.horizon.corridor import W_TRACK, W_TRACK_BRAKE, CorridorFaces, corridor_plan
 from planner.horizon.model import (
@@ -42,7 +43,6 @@ from planner.horizon.model import (
 )
 from planner.horizon.prune import boxes_overlap, expand_faces, inside_depth, segments_hit
 from planner.horizon.reference import Reference, shifted_plan
-from planner.horizon.solver import MilpRun, run_highs
 from planner.horizon.types import (
     Binaries,
     PlanStatus,
@@ -84,7 +84,7 @@ def plan_step(inp: StepInput, clock: Clock | None = None) -> StepResult:
     if tried.result is not None:
         return tried.result
     return _fallback(inp, tried.model, ref, tried.run, tried.note, tried.warm_given, clock,
-                     t0, tried.build_s, tried.limit)
+                     t0, tried.build_s, tried.time_limit_s)
 
 
 @dataclass(frozen=True)
@@ -97,7 +97,7 @@ class _Tried:
     note: str
     warm_given: bool
     build_s: float | None
-    limit: float
+    time_limit_s: float
 
 
 def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
@@ -111,22 +111,22 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
     warm_given = start_idx is not None
     t_built = clock() if clock is not None else None
     build_s = None if t0 is None or t_built is None else t_built - t0
-    limit = inp.budget - (build_s or 0.0)
+    time_limit_s = o.budget_s - (build_s or 0.0)
     run: MilpRun | None = None
     note = model.infeasible
     if model.milp is not None:
-        run = run_highs(model.milp, time_limit=limit, mip_rel_gap=o.mip_rel_gap, seed=o.seed,
-                        start_idx=start_idx, start_val=start_val)
+        run = run_highs(model.milp, time_limit_s=time_limit_s, mip_rel_gap=o.mip_rel_gap,
+                        seed=o.seed, start_idx=start_idx, start_val=start_val)
         if run.x is not None:
             dec = decode(model, run.x)
             if _plan_ok(inp, dec.positions):
                 return _Tried(_milp_result(inp, model, run, dec, warm_given, clock, t0,
-                                           build_s, limit),
-                              model, run, "", warm_given, build_s, limit)
+                                           build_s, time_limit_s),
+                              model, run, "", warm_given, build_s, time_limit_s)
             note = "MILP plan failed the final collision check"
         else:
-            note = f"MILP: {run.status}"
-    return _Tried(None, model, run, note, warm_given, build_s, limit)
+            note = f"MILP: {run.highs_status}"
+    return _Tried(None, model, run, note, warm_given, build_s, time_limit_s)
 
 
 # ----------------------------------------------------------------------------- MILP
@@ -134,7 +134,7 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
 
 def _milp_result(inp: StepInput, model: StepModel, run: MilpRun, dec: Decoded,
                  warm_given: bool, clock: Clock | None, t0: float | None,
-                 build_s: float | None, limit: float) -> StepResult:
+                 build_s: float | None, time_limit_s: float) -> StepResult:
     sep = model.sep
     rows = dec.pair_face
     has = rows >= 0
@@ -162,13 +162,13 @@ def _milp_result(inp: StepInput, model: StepModel, run: MilpRun, dec: Decoded,
     return StepResult(
         status=status, positions=dec.positions, velocities=dec.velocities,
         accelerations=dec.accelerations, setpoint=setpoint, dt=inp.options.dt,
-        objective=run.objective, mip_gap=run.gap, mip_status=run.status, nodes=run.nodes,
+        objective=run.objective, mip_gap=run.gap, mip_status=run.highs_status, nodes=run.nodes,
         binaries=binaries, reach_step=dec.reach_step, cost_point=dec.cost_point,
         goal_digest=inp.goals[0].cost_map.digest, cost_digest=cost_digest,
         size=model.size, size_unpruned=model.size_unpruned, warm_start_given=warm_given,
         warm_start_accepted=run.start_accepted,
         recovery=dec.recovery, note="" if run.optimal else "stopped at the time limit",
-        timings=_timings(clock, t0, build_s, run.run_time, None, limit),
+        timings=_timings(clock, t0, build_s, run.run_time_s, None, time_limit_s),
     )
 
 
@@ -194,7 +194,7 @@ def _plan_ok(inp: StepInput, pos: FloatArray) -> bool:
 
 def _fallback(inp: StepInput, model: StepModel, ref: Reference | None, run: MilpRun | None,
               note: str, warm_given: bool, clock: Clock | None, t0: float | None,
-              build_s: float | None, limit: float) -> StepResult:
+              build_s: float | None, time_limit_s: float) -> StepResult:
     o = inp.options
     lim = inp.limits
     track = W_TRACK
@@ -245,15 +245,15 @@ def _fallback(inp: StepInput, model: StepModel, ref: Reference | None, run: Milp
     setpoint = sanitise_setpoint(vel[1], acc[0], lim)
     return StepResult(
         status=status, positions=pos, velocities=vel, accelerations=acc, setpoint=setpoint,
-        dt=o.dt, objective=None, mip_gap=None, mip_status="" if run is None else run.status,
+        dt=o.dt, objective=None, mip_gap=None, mip_status="" if run is None else run.highs_status,
         nodes=0 if run is None else run.nodes, binaries=binaries, reach_step=reach,
         cost_point=x_goal.copy() if status == PlanStatus.CORRIDOR else None,
         goal_digest=inp.goals[0].cost_map.digest, cost_digest=cost_digest,
         size=model.size, size_unpruned=model.size_unpruned, warm_start_given=warm_given,
         warm_start_accepted=run is not None and run.start_accepted,
         recovery=recovery, note=note,
-        timings=_timings(clock, t0, build_s, None if run is None else run.run_time, qp_s,
-                         limit if model.milp is not None else None),
+        timings=_timings(clock, t0, build_s, None if run is None else run.run_time_s, qp_s,
+                         time_limit_s if model.milp is not None else None),
     )
 
 
@@ -340,9 +340,10 @@ def _best_per_owner(owner: IntArray, score: FloatArray, n: int) -> IntArray:
 
 
 def _timings(clock: Clock | None, t0: float | None, build_s: float | None,
-             milp_s: float | None, qp_s: float | None, limit: float | None) -> Timings:
+             milp_s: float | None, qp_s: float | None, time_limit_s: float | None
+             ) -> Timings:
     total = None
     if clock is not None and t0 is not None:
         total = clock() - t0
     return Timings(build_s=build_s, milp_s=milp_s, corridor_s=qp_s, total_s=total,
-                   time_limit_s=limit)
+                   time_limit_s=time_limit_s)

@@ -14,7 +14,7 @@ from __future__ import annotations
 import hashlib
 import math
 from collections.abc import Mapping, Sequence
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from enum import StrEnum
 from typing import Any, Protocol
 
@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from planner.geometry import Polytope
+from planner.settings import SettingError, Spec, check, from_mapping, setting
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
@@ -371,123 +372,121 @@ class OtherPlan:
         return cls(str(d["id"]), decode_array(d["positions"]))
 
 
+class StepSettingError(StepInputError, SettingError):
+    """A step setting out of its range, of the wrong type, or unknown (``options.<name>``)."""
+
+
+def _options_error(name: str, reason: str) -> StepSettingError:
+    return StepSettingError(name, reason, "options.")
+
+
+def _decode_setting(spec: Spec, value: Any) -> Any:
+    """A recorded value of a declared setting ('inf' / 'nan' strings for floats)."""
+    if spec.kind is float and not (value is None and spec.optional):
+        return dec_float(value)
+    return value
+
+
 @dataclass(frozen=True)
 class StepOptions:
-    """Settings of one receding-horizon step (formulation.md §3)."""
+    """Settings of one receding-horizon step (formulation.md §3): the one declaration of
+    each, with its unit, range and default (:func:`planner.settings.setting`).
 
-    dt: float = 1.0
+    Validated once, when built; :meth:`from_dict` refuses unknown keys. A scenario's
+    ``planning`` section sets the ones named in :data:`planner.scenario.STEP_KEYS`.
+    """
+
+    dt: float = setting(1.0, unit="s", lo=0.0, lo_open=True)
     """Δt [s], > 0."""
-    horizon: int = 10
+    horizon: int = setting(10, unit="steps", lo=1)
     """N [steps], >= 1."""
-    speed_sides: int = 16
-    """n of the speed polygon (2D) or sphere grid (3D, even)."""
-    accel_sides: int = 16
-    """n of the acceleration polygon."""
-    line_of_sight_tests: int = 4
-    """N_test: pieces of the terminal line p_N -> x_opt, each checked with shared binaries."""
-    line_of_sight_terrain: bool = True
+    budget_s: float = setting(0.5, unit="s", lo=0.0)
+    """Wall-clock budget of the step [s], >= 0: HiGHS's time limit, less the build time
+    when a clock is given to the step. A scenario's ``planning.budget`` (> 0, <= Δt) is
+    in scenario time; an agent flying at time scale s gives its planner budget / s, and
+    offline missions a safety stop no solve reaches (``planner.mission.OFFLINE_BUDGET_S``)."""
+    speed_sides: int = setting(16, lo=4)
+    """n of the speed polygon (2D) or sphere grid (3D, even), >= 4."""
+    accel_sides: int = setting(16, lo=4)
+    """n of the acceleration polygon (2D) or sphere grid (3D, even), >= 4."""
+    line_of_sight_tests: int = setting(4, lo=1)
+    """N_test: pieces of the terminal line p_N -> x_opt, each checked with shared
+    binaries, >= 1."""
+    line_of_sight_terrain: bool = setting(True)
     """Check the terminal line against terrain boxes too. False leaves them out of the
     line-of-sight test (eqs. 17-18) only: the trajectory itself still avoids them. A line
     through a hill makes the cost-to-go optimistic but cannot trap the vehicle (it can
     always climb over terrain), and over a DEM these pairs were most of the binaries."""
-    waypoint_tolerance: float = 1.0
-    """ε: w1 counts as reached within this ∞-norm distance [m]."""
-    waypoint_margin: float | None = None
-    """The plan aims this much inside ε [m], so that tracking errors of the autopilot
-    (a velocity-tracking point mass deviates up to Δt² a_max / 8 per step) still land
-    the flown sample within ε. None: min(ε / 2, Δt² a_max / 8)."""
-    smoothing: float = 1e-3
-    """ρ: weight of Σ|a|₁ [s³/m]."""
-    altitude_weight: float = 0.0
-    """α: time-to-go penalty per metre above ``altitude_reference`` per step [s/m] (3D)."""
-    altitude_reference: float = 0.0
-    """z_ref [m]."""
-    mip_rel_gap: float = 1e-3
-    """HiGHS relative MIP gap."""
-    seed: int = 0
+    waypoint_tolerance: float = setting(1.0, unit="m", lo=0.0, lo_open=True)
+    """ε: w1 counts as reached within this ∞-norm distance [m], > 0."""
+    waypoint_margin: float | None = setting(None, unit="m", kind=float, lo=0.0)
+    """The plan aims this much inside ε [m], 0 <= margin < ε, so that tracking errors of
+    the autopilot (a velocity-tracking point mass deviates up to Δt² a_max / 8 per step)
+    still land the flown sample within ε. None: min(ε / 2, Δt² a_max / 8)."""
+    smoothing: float = setting(1e-3, unit="s³/m", lo=0.0)
+    """ρ: weight of Σ|a|₁ [s³/m], >= 0."""
+    altitude_weight: float = setting(0.0, unit="s/m", lo=0.0)
+    """α: time-to-go penalty per metre above ``altitude_reference`` per step [s/m] (3D),
+    >= 0."""
+    altitude_reference: float = setting(0.0, unit="m")
+    """z_ref [m], finite."""
+    mip_rel_gap: float = setting(1e-3, lo=0.0)
+    """HiGHS relative MIP gap, >= 0."""
+    seed: int = setting(0)
     """HiGHS random_seed (with threads=1 the solve is reproducible)."""
-    prune: bool = True
+    prune: bool = setting(True)
     """Leave out obstacles, faces, goal binaries and cost points that cannot matter."""
-    use_warm_start: bool = True
+    use_warm_start: bool = setting(True)
     """Give HiGHS the shifted previous solution as a MIP start."""
-    first_segment_tangents: bool = True
+    first_segment_tangents: bool = setting(True)
     """Add the planes through p_0 tangent to each nearby obstacle to the faces of segment
     0, which makes its inter-sample test exact (see planner.horizon.prune)."""
-    numeric_margin: float = 1e-3
-    """Planned samples keep this much more than the obstacle's margin [m], so that solver
-    tolerances times big-M never put a planned segment inside an obstacle."""
-    recovery_weight: float = 100.0
+    numeric_margin: float = setting(1e-3, unit="m", lo=0.0)
+    """Planned samples keep this much more than the obstacle's margin [m], >= 0, so that
+    solver tolerances times big-M never put a planned segment inside an obstacle."""
+    recovery_weight: float = setting(100.0, unit="s/m", lo=0.0)
     """Penalty [s/m] of the slack that lets a vehicle that starts inside an obstacle's
     margin (or closer than d_sep to another UAV, or below the floor) plan its way out."""
-    search_tube: float | None = None
+    search_tube: float | None = setting(None, unit="m", kind=float, lo=0.0, lo_open=True)
     """Half-width [m] at step N of the box around the shifted previous plan that the new
     plan must stay in (``search_tube k / N`` at step ``k``, never less than
-    ``a_max Δt²``), None: the whole reachable box. Over terrain the reachable box holds
-    hundreds of terrain boxes and each brings its face binaries; the tube keeps only
+    ``a_max Δt²``), > 0; None: the whole reachable box. Over terrain the reachable box
+    holds hundreds of terrain boxes and each brings its face binaries; the tube keeps only
     those near where the vehicle was going. It removes plans, never adds one: every plan
     is still collision-free and within the limits (see :func:`planner.horizon.reach.tube_boxes`)."""
-    terrain_exact_segments: int | None = None
-    """3D: the first this many segments avoid every terrain box exactly (face
+    terrain_exact_segments: int | None = setting(None, kind=int, lo=1)
+    """3D: the first this many segments (>= 1) avoid every terrain box exactly (face
     binaries); each later segment instead keeps above the highest terrain box under
     its search box, a convex bound with no binaries (see
     :mod:`planner.horizon.floors`). Conservative: plans stay collision-free. None:
     every segment exact (the paper's model). Best with ``search_tube``, which keeps
     the far search boxes small enough for the floors to stay low."""
-    corridor_max_iter: int = 4000
-    """OSQP iteration cap of the fallback (deterministic, no wall clock)."""
-    corridor_slack_weight: float = 1000.0
-    """Linear penalty on corridor slack [1/m] (exact penalty: slack only when needed)."""
+    corridor_max_iter: int = setting(4000, lo=1)
+    """OSQP iteration cap of the fallback (deterministic, no wall clock), >= 1."""
+    corridor_slack_weight: float = setting(1000.0, unit="1/m", lo=0.0)
+    """Linear penalty on corridor slack [1/m], >= 0 (exact penalty: slack only when
+    needed)."""
 
     def __post_init__(self) -> None:
-        if not (math.isfinite(self.dt) and self.dt > 0.0):
-            raise StepInputError(f"options.dt: must be > 0, got {self.dt!r}")
-        if self.horizon < 1:
-            raise StepInputError(f"options.horizon: must be >= 1, got {self.horizon}")
-        if self.line_of_sight_tests < 1:
-            raise StepInputError("options.line_of_sight_tests: must be >= 1")
-        for name in ("speed_sides", "accel_sides"):
-            if getattr(self, name) < 3:
-                raise StepInputError(f"options.{name}: must be >= 3")
-        for name in ("waypoint_tolerance",):
-            x = getattr(self, name)
-            if not (math.isfinite(x) and x > 0.0):
-                raise StepInputError(f"options.{name}: must be > 0, got {x!r}")
-        if self.waypoint_margin is not None and not (
-                math.isfinite(self.waypoint_margin)
-                and 0.0 <= self.waypoint_margin < self.waypoint_tolerance):
-            raise StepInputError("options.waypoint_margin: must be in [0, waypoint_tolerance)")
-        for name in ("smoothing", "altitude_weight", "mip_rel_gap", "numeric_margin",
-                     "recovery_weight", "corridor_slack_weight"):
-            x = getattr(self, name)
-            if not (math.isfinite(x) and x >= 0.0):
-                raise StepInputError(f"options.{name}: must be finite and >= 0, got {x!r}")
-        if self.search_tube is not None and not (
-                math.isfinite(self.search_tube) and self.search_tube > 0.0):
-            raise StepInputError(f"options.search_tube: must be > 0, got {self.search_tube!r}")
-        if self.terrain_exact_segments is not None and self.terrain_exact_segments < 1:
-            raise StepInputError("options.terrain_exact_segments: must be >= 1, got "
-                                 f"{self.terrain_exact_segments!r}")
-        if not math.isfinite(self.altitude_reference):
-            raise StepInputError("options.altitude_reference: must be finite")
+        check(self, _options_error)
+        if self.waypoint_margin is not None and not self.waypoint_margin < self.waypoint_tolerance:
+            raise _options_error("waypoint_margin", "must be < waypoint_tolerance "
+                                 f"({self.waypoint_tolerance:g}), got {self.waypoint_margin:g}")
 
     @classmethod
     def from_scenario(cls, scenario: Any, **overrides: Any) -> StepOptions:
-        """The scenario's planning settings and altitude weight; ``overrides`` win."""
+        """The scenario's step settings with its altitude weight (3D) and reference (its
+        terrain floor, or 0, when unset); ``overrides`` win."""
         pl = scenario.planning
         z_ref = pl.altitude_reference
         if z_ref is None:
             z_ref = scenario.floor_z if scenario.floor_z is not None else 0.0
         kw: dict[str, Any] = dict(
-            dt=pl.dt, horizon=pl.horizon, speed_sides=pl.speed_sides,
-            accel_sides=pl.accel_sides, line_of_sight_tests=pl.line_of_sight_tests,
-            line_of_sight_terrain=pl.line_of_sight_terrain,
-            waypoint_tolerance=pl.waypoint_tolerance, smoothing=pl.smoothing,
             altitude_weight=scenario.weights.altitude if scenario.dim == 3 else 0.0,
-            altitude_reference=float(z_ref), search_tube=pl.search_tube,
-            terrain_exact_segments=pl.terrain_exact_segments,
+            altitude_reference=float(z_ref),
         )
         kw.update(overrides)
-        return cls(**kw)
+        return replace(pl.step, **kw)
 
     def planning_tolerance(self, a_max: float) -> float:
         """ε less the margin: how close to w1 the plan itself must come [m]."""
@@ -502,17 +501,10 @@ class StepOptions:
 
     @classmethod
     def from_dict(cls, d: Mapping[str, Any]) -> StepOptions:
-        kw: dict[str, Any] = {}
-        for f in cls.__dataclass_fields__.values():
-            if f.name not in d:
-                continue
-            v = d[f.name]
-            if f.type == "float":
-                v = dec_float(v)
-            elif f.type == "float | None":
-                v = dec_opt_float(v)
-            kw[f.name] = v
-        return cls(**kw)
+        """Inverse of :meth:`to_dict`; an unknown key is an error (``options.<key>``).
+        Recordings of an older layout are mapped by their reader
+        (:func:`replay.solve_log.upgrade_input`)."""
+        return from_mapping(cls, d, _options_error, _decode_setting)
 
 
 @dataclass(frozen=True, eq=False)
@@ -571,6 +563,12 @@ class WarmStart:
         )
 
 
+_INPUT_KEYS = frozenset((
+    "position", "velocity", "limits", "goals", "obstacles", "route_distance", "final",
+    "floor_z", "others", "d_sep", "warm", "options"))
+"""The keys of :meth:`StepInput.to_dict` (what :meth:`StepInput.from_dict` accepts)."""
+
+
 @dataclass(frozen=True, eq=False)
 class StepInput:
     """Everything one receding-horizon step depends on (it reads nothing else)."""
@@ -595,9 +593,7 @@ class StepInput:
     """|p_k - q_k|_∞ >= d_sep against every other plan [m]."""
     warm: WarmStart | None = None
     options: StepOptions = field(default_factory=StepOptions)
-    budget: float = 0.5
-    """Wall-clock budget of the step [s] (HiGHS's time limit, less build time if a clock
-    is given)."""
+    """Settings of the step, its budget (``options.budget_s``) included."""
 
     def __post_init__(self) -> None:
         p = _farr(self.position, "position", 1)
@@ -632,7 +628,7 @@ class StepInput:
         for o in self.others:
             if o.positions.shape[1] != d or not np.all(np.isfinite(o.positions)):
                 raise StepInputError(f"others[{o.id}]: positions must be finite (K, {d})")
-        for name in ("route_distance", "d_sep", "budget"):
+        for name in ("route_distance", "d_sep"):
             x = getattr(self, name)
             if not (math.isfinite(x) and x >= 0.0):
                 raise StepInputError(f"{name}: must be finite and >= 0, got {x!r}")
@@ -665,7 +661,7 @@ class StepInput:
             "floor_z": enc_float(self.floor_z), "others": [o.to_dict() for o in self.others],
             "d_sep": enc_float(self.d_sep),
             "warm": None if self.warm is None else self.warm.to_dict(),
-            "options": self.options.to_dict(), "budget": enc_float(self.budget),
+            "options": self.options.to_dict(),
         }
 
     @classmethod
@@ -673,6 +669,9 @@ class StepInput:
                   cost_maps: Mapping[str, CostMapData] | None = None) -> StepInput:
         """Rebuild an input; ``obstacles`` / ``cost_maps`` (by digest) resolve what
         :meth:`to_dict` wrote as digests only (a mismatch raises StepInputError)."""
+        unknown = set(d) - _INPUT_KEYS
+        if unknown:
+            raise StepInputError(f"{sorted(unknown)[0]}: unknown field of a step input")
         od = d["obstacles"]
         if "polytopes" in od:
             obs = ObstacleSet.from_dict(od)
@@ -699,7 +698,7 @@ class StepInput:
             others=tuple(OtherPlan.from_dict(o) for o in d["others"]),
             d_sep=dec_float(d["d_sep"]),
             warm=None if d["warm"] is None else WarmStart.from_dict(d["warm"]),
-            options=StepOptions.from_dict(d["options"]), budget=dec_float(d["budget"]),
+            options=StepOptions.from_dict(d["options"]),
         )
 
 
