@@ -172,7 +172,7 @@ class UavAgent:
         self.limits = SpeedLimits(v.v_max, v.climb_max if self.dim == 3 else None,
                                   v.descent_max if self.dim == 3 else None)
         self.route = RouteState(self.uav_id, {w.id: w.position for w in scenario.waypoints},
-                                scenario.planning.waypoint_tolerance)
+                                scenario.planning.step.waypoint_tolerance)
         self.peers = PeerTable(self.uav_id, self.dim, stale_s=max(3.0, 3 * self.dt_wall_s))
         self.known_visits = VisitBook((v.id for v in scenario.vehicles),
                                       (w.id for w in scenario.waypoints))

@@ -55,7 +55,7 @@ class StepStats:
 
     step: int
     t: float
-    status: str
+    status: PlanStatus
     objective: float | None
     mip_gap: float | None
     nodes: int
@@ -117,7 +117,7 @@ class MissionResult:
         counts = {s.value: 0 for s in PlanStatus}
         for f in self.flights.values():
             for s in f.steps:
-                counts[s.status] += 1
+                counts[s.status.value] += 1
         return counts
 
 
@@ -207,7 +207,7 @@ def fly_mission(
 
 def _stats(k: int, t: float, r: StepResult) -> StepStats:
     return StepStats(
-        step=k, t=t, status=r.status.value, objective=r.objective, mip_gap=r.mip_gap,
+        step=k, t=t, status=r.status, objective=r.objective, mip_gap=r.mip_gap,
         nodes=r.nodes, variables=r.size.variables, binaries=r.size.binaries, rows=r.size.rows,
         variables_unpruned=r.size_unpruned.variables,
         binaries_unpruned=r.size_unpruned.binaries, rows_unpruned=r.size_unpruned.rows,
@@ -270,7 +270,7 @@ def mission_report(result: MissionResult, *, timings: bool = False) -> dict[str,
     for uav, f in result.flights.items():
         steps = []
         for s in f.steps:
-            row = {"step": s.step, "t_s": s.t, "status": s.status, "objective": s.objective,
+            row = {"step": s.step, "t_s": s.t, "status": s.status.value, "objective": s.objective,
                    "mip_gap": s.mip_gap, "nodes": s.nodes,
                    "milp": [s.variables, s.binaries, s.rows],
                    "milp_unpruned": [s.variables_unpruned, s.binaries_unpruned,

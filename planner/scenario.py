@@ -22,6 +22,7 @@ import numpy as np
 import yaml
 
 from planner import terrain as terrain_mod
+from planner.assignment.problem import AssignmentMethod
 from planner.fields import (
     Fields,
     ScenarioError,
@@ -151,10 +152,11 @@ class PlanningSettings:
 @dataclass(frozen=True)
 class AssignmentSettings:
     return_to_start: bool = False
-    method: str = "auto"
-    """``auto``, ``enumeration`` or ``scalable``."""
-    time_limit: float = 10.0
-    """Upper bound on the scalable method's solve time [s], > 0."""
+    method: AssignmentMethod = AssignmentMethod.AUTO
+    """``auto``, ``enumeration`` or ``scalable`` in the file."""
+    time_limit_s: float = 10.0
+    """Safety stop of each HiGHS solve of the assignment [s], > 0 (file key
+    ``time_limit``); the scalable method is bounded by iterations, not by a clock."""
 
 
 @dataclass(frozen=True)
@@ -339,9 +341,9 @@ def _assignment(f: Fields) -> AssignmentSettings:
     method = f.get("method", as_str, d.method)
     if method not in _METHODS:
         raise ScenarioError(f.at("method"), f"must be one of {', '.join(_METHODS)}, got {method!r}")
-    limit = positive(f.get("time_limit", as_float, d.time_limit), f.at("time_limit"))
+    limit = positive(f.get("time_limit", as_float, d.time_limit_s), f.at("time_limit"))
     f.done()
-    return AssignmentSettings(ret, method, limit)
+    return AssignmentSettings(ret, AssignmentMethod(method), limit)
 
 
 def _weights(f: Fields) -> Weights:

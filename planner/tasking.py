@@ -13,7 +13,12 @@ from typing import Any
 
 import numpy as np
 
-from planner.assignment import AssignmentProblem, AssignmentResult, solve_assignment
+from planner.assignment import (
+    AssignmentMethod,
+    AssignmentProblem,
+    AssignmentResult,
+    solve_assignment,
+)
 from planner.geometry import FloatArray, Polytope
 from planner.scenario import Scenario
 from planner.visibility import DistanceTables, build_visibility_graph, distance_tables
@@ -61,7 +66,7 @@ def assign_mission(
     waypoint_ids: Sequence[str] | None = None,
     obstacles: Sequence[Polytope] | None = None,
     steiner_per_edge: int = 0,
-    method: str | None = None,
+    method: AssignmentMethod | str | None = None,
     seed: int = 0,
 ) -> MissionAssignment:
     """Split ``scenario``'s waypoints between its UAVs, minimising the longest route (eq. 6-8).
@@ -101,7 +106,7 @@ def assign_mission(
     )
     result = solve_assignment(
         problem, method=method or scenario.assignment.method,
-        time_limit_s=scenario.assignment.time_limit, seed=seed,
+        time_limit_s=scenario.assignment.time_limit_s, seed=seed,
     )
     return MissionAssignment(result, tables, problem.uav_ids, problem.waypoint_ids,
                              start_points, scenario.assignment.return_to_start)
@@ -119,8 +124,8 @@ def assignment_report(ma: MissionAssignment, *, wall_time_s: float | None = None
             "path_enu_m": np.round(ma.path(p), 6).tolist(),
         }
     report: dict[str, Any] = {
-        "method": r.method,
-        "status": r.status,
+        "method": r.method.value,
+        "status": r.status.value,
         "objective_s": r.objective,
         "makespan_s": r.makespan,
         "total_flight_time_s": r.total_time,

@@ -12,20 +12,23 @@ from planner.assignment.columns import MAX_ENUMERATION_WAYPOINTS
 from planner.assignment.evaluate import RouteEvaluation, evaluate_routes
 from planner.assignment.problem import (
     AssignmentInputError,
+    AssignmentMethod,
     AssignmentProblem,
     AssignmentResult,
+    AssignmentStatus,
     InfeasibleError,
     euclidean_problem,
 )
-from planner.assignment.solve import AUTO_ENUMERATION_MAX, METHODS, solve_assignment
+from planner.assignment.solve import AUTO_ENUMERATION_MAX, solve_assignment
 
 __all__ = [
     "AUTO_ENUMERATION_MAX",
     "MAX_ENUMERATION_WAYPOINTS",
-    "METHODS",
     "AssignmentInputError",
+    "AssignmentMethod",
     "AssignmentProblem",
     "AssignmentResult",
+    "AssignmentStatus",
     "InfeasibleError",
     "RouteEvaluation",
     "euclidean_problem",

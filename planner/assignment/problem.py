@@ -8,11 +8,35 @@ from __future__ import annotations
 
 from collections.abc import Sequence
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 
 #: Relative tolerance for the symmetry check of `waypoint_to_waypoint`.
 _SYMMETRY_RTOL = 1e-9
+
+
+class AssignmentMethod(StrEnum):
+    """How the waypoints are assigned (formulation.md §2)."""
+
+    AUTO = "auto"
+    """Enumeration up to ``AUTO_ENUMERATION_MAX`` waypoints, else the scalable method."""
+    ENUMERATION = "enumeration"
+    """Held-Karp columns + set-partitioning MILP: exact."""
+    ILS = "ils"
+    """The scalable method: iterated local search with a Lagrangian lower bound. Scenario
+    files and the command line call it ``scalable`` (accepted here too)."""
+
+    @classmethod
+    def _missing_(cls, value: object) -> AssignmentMethod | None:
+        return cls.ILS if value == "scalable" else None
+
+
+class AssignmentStatus(StrEnum):
+    OPTIMAL = "optimal"
+    """The gap is closed."""
+    FEASIBLE = "feasible"
+    """A valid assignment, gap > 0."""
 
 
 class AssignmentInputError(ValueError):
@@ -170,10 +194,9 @@ class AssignmentResult:
     lower_bound: float
     #: Proven relative optimality gap, (objective - lower_bound) / objective.
     mip_gap: float
-    #: "enumeration" (Held-Karp columns + set partitioning) or "ils" (scalable).
-    method: str
-    #: "optimal" (gap closed) or "feasible" (valid assignment, gap > 0).
-    status: str
+    #: The method that ran: ENUMERATION or ILS (never AUTO).
+    method: AssignmentMethod
+    status: AssignmentStatus
     #: Where `lower_bound` comes from: "milp", "lagrangian", "waypoint", "trivial".
     bound_source: str
     #: Number of set-partitioning columns given to HiGHS (0 if none).

@@ -34,7 +34,7 @@ import scipy.sparse as sp
 
 from planner.assignment.columns import Columns
 from planner.assignment.mask_search import least_total_search
-from planner.assignment.problem import AssignmentInputError, InfeasibleError
+from planner.assignment.problem import AssignmentInputError, AssignmentStatus, InfeasibleError
 from planner.highs import MilpRun, MilpStatus, solve_milp
 
 #: Relative tolerance on times when comparing columns with a threshold.
@@ -51,8 +51,8 @@ class PartitionSolution:
     """Chosen subset mask per UAV, with HiGHS's proof."""
 
     masks: tuple[int, ...]
-    #: "optimal" or "feasible" (stopped by the safety time limit with an incumbent).
-    status: str
+    #: FEASIBLE: stopped by the safety time limit with an incumbent.
+    status: AssignmentStatus
     #: Proven lower bound on the objective of formulation.md §2.
     lower_bound: float
     #: Columns in the largest MILP given to HiGHS.
@@ -78,7 +78,7 @@ def solve_set_partition(
     """
     pr = columns.problem
     if pr.n_wp == 0:
-        return PartitionSolution((0,) * pr.n_uav, "optimal", 0.0, 0, 0.0, "milp")
+        return PartitionSolution((0,) * pr.n_uav, AssignmentStatus.OPTIMAL, 0.0, 0, 0.0, "milp")
     _check_start(columns, start_masks)
     if pr.alpha == 0.0 and columns.metric:
         return _solve_makespan(columns, start_masks, seed, time_limit_s, tie_break)
@@ -172,7 +172,7 @@ def _solve_makespan(
         largest = max(largest, size)
     return PartitionSolution(
         masks=tuple(best),
-        status="optimal" if proven else "feasible",
+        status=AssignmentStatus.OPTIMAL if proven else AssignmentStatus.FEASIBLE,
         lower_bound=t_best if proven else waypoint_bound(columns),
         n_columns=largest,
         run_time_s=run_time,
@@ -314,7 +314,7 @@ def _solve_weighted(
         if out.status is MilpStatus.INFEASIBLE:
             raise InfeasibleError("assignment: no feasible split of the waypoints")
         return PartitionSolution(
-            tuple(start), "feasible", max(t_floor, waypoint_bound(columns)), k,
+            tuple(start), AssignmentStatus.FEASIBLE, max(t_floor, waypoint_bound(columns)), k,
             run_time + out.run_time_s, "milp" if t_floor > 0 else "waypoint",
         )
     chosen = _shortcut(_picked(out, uav, mask), m)
@@ -323,7 +323,7 @@ def _solve_weighted(
     proven = out.status is MilpStatus.OPTIMAL
     return PartitionSolution(
         masks=tuple(chosen),
-        status="optimal" if proven else "feasible",
+        status=AssignmentStatus.OPTIMAL if proven else AssignmentStatus.FEASIBLE,
         lower_bound=min(max(out.dual_bound, t_floor), _objective(columns, chosen)),
         n_columns=k,
         run_time_s=run_time + out.run_time_s,

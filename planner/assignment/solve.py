@@ -13,8 +13,10 @@ from planner.assignment.local_search import SearchSettings, iterated_local_searc
 from planner.assignment.mask_search import search_masks
 from planner.assignment.problem import (
     AssignmentInputError,
+    AssignmentMethod,
     AssignmentProblem,
     AssignmentResult,
+    AssignmentStatus,
     InfeasibleError,
     metric_closure,
 )
@@ -22,7 +24,6 @@ from planner.assignment.set_partition import feasible_partition, solve_set_parti
 
 #: "auto" enumerates up to this many waypoints (measured: bench/assignment.py).
 AUTO_ENUMERATION_MAX = 16
-METHODS = ("auto", "enumeration", "ils")
 #: Gaps below this are reported as optimal.
 _GAP_TOL = 1e-9
 
@@ -47,7 +48,7 @@ def _restarts(iterations: int) -> int:
 def solve_assignment(
     problem: AssignmentProblem,
     *,
-    method: str = "auto",
+    method: AssignmentMethod | str = AssignmentMethod.AUTO,
     time_limit_s: float = 10.0,
     seed: int = 0,
     iterations: int | None = None,
@@ -55,9 +56,10 @@ def solve_assignment(
 ) -> AssignmentResult:
     """Assign every waypoint to one UAV and order each UAV's route (formulation.md §2).
 
-    method: "enumeration" (Held-Karp columns + set-partitioning MILP, exact),
-    "ils" (iterated local search with a Lagrangian lower bound, for large
-    missions), or "auto" (enumeration up to AUTO_ENUMERATION_MAX waypoints).
+    method: an :class:`AssignmentMethod` or its name ("enumeration": Held-Karp columns +
+    set-partitioning MILP, exact; "ils" or "scalable": iterated local search with a
+    Lagrangian lower bound, for large missions; "auto": enumeration up to
+    AUTO_ENUMERATION_MAX waypoints).
     `time_limit_s` is a safety stop for each HiGHS solve only; results do not
     depend on it unless it is reached (then `status` is "feasible"). The
     scalable method is bounded by `iterations` (default by size,
@@ -68,16 +70,20 @@ def solve_assignment(
     Raises InfeasibleError when no assignment visits every waypoint within the
     UAVs' endurance, AssignmentInputError on a bad argument.
     """
-    if method not in METHODS:
-        raise AssignmentInputError(f"method: must be one of {', '.join(METHODS)}, got {method!r}")
+    try:
+        method = AssignmentMethod(method)
+    except ValueError:
+        names = ", ".join(m.value for m in AssignmentMethod)
+        raise AssignmentInputError(f"method: must be one of {names}, got {method!r}") from None
     if not np.isfinite(time_limit_s) or time_limit_s <= 0:
         raise AssignmentInputError(f"time_limit_s: must be finite and > 0, got {time_limit_s}")
     if iterations is not None and iterations < 0:
         raise AssignmentInputError(f"iterations: must be >= 0, got {iterations}")
-    if method == "auto":
-        method = "enumeration" if problem.n_wp <= AUTO_ENUMERATION_MAX else "ils"
+    if method is AssignmentMethod.AUTO:
+        method = (AssignmentMethod.ENUMERATION if problem.n_wp <= AUTO_ENUMERATION_MAX
+                  else AssignmentMethod.ILS)
     _check_reachable(problem)
-    if method == "enumeration":
+    if method is AssignmentMethod.ENUMERATION:
         return _enumeration(problem, time_limit_s=time_limit_s, seed=seed, tie_break=tie_break)
     return _scalable(problem, seed=seed, iterations=iterations)
 
@@ -116,7 +122,7 @@ def _enumeration(
         problem,
         routes,
         lower=sol.lower_bound,
-        method="enumeration",
+        method=AssignmentMethod.ENUMERATION,
         bound_source=sol.bound_source,
         n_columns=sol.n_columns,
         milp_time_s=sol.run_time_s,
@@ -144,12 +150,12 @@ def _scalable(problem: AssignmentProblem, *, seed: int, iterations: int | None) 
         problem,
         found.routes,
         lower=lb.objective,
-        method="ils",
+        method=AssignmentMethod.ILS,
         bound_source=lb.source,
         n_columns=0,
         milp_time_s=0.0,
         iterations=found.iterations,
-        proven_status="feasible",
+        proven_status=AssignmentStatus.FEASIBLE,
     )
 
 
@@ -158,12 +164,12 @@ def _result(
     routes: Sequence[Sequence[int]],
     *,
     lower: float,
-    method: str,
+    method: AssignmentMethod,
     bound_source: str,
     n_columns: int,
     milp_time_s: float,
     iterations: int,
-    proven_status: str,
+    proven_status: AssignmentStatus,
 ) -> AssignmentResult:
     ev = evaluate_routes(problem, routes)
     if not ev.feasible:
@@ -171,7 +177,9 @@ def _result(
     lower = min(float(lower), ev.objective)
     gap = max(0.0, (ev.objective - lower) / ev.objective) if ev.objective > 0 else 0.0
     # HiGHS's proof holds within its tolerances; a bound that meets the objective is a proof.
-    status = "optimal" if proven_status == "optimal" or gap <= _GAP_TOL else "feasible"
+    status = (AssignmentStatus.OPTIMAL
+              if proven_status is AssignmentStatus.OPTIMAL or gap <= _GAP_TOL
+              else AssignmentStatus.FEASIBLE)
     return AssignmentResult(
         routes=tuple(tuple(int(i) for i in r) for r in routes),
         visit_times=ev.visit_times,

@@ -11,7 +11,13 @@ All inputs and outputs are plain dataclasses with ``to_dict`` / ``from_dict``.
 """
 
 
-from planner.horizon.fixed import FixedResult, FixedRoute, fixed_horizon_length, plan_fixed_horizon
+from planner.horizon.fixed import (
+    FixedResult,
+    FixedRoute,
+    FixedStatus,
+    fixed_horizon_length,
+    plan_fixed_horizon,
+)
 from planner.horizon.step import plan_step
 from planner.horizon.types import (
     Binaries,
@@ -36,6 +42,7 @@ __all__ = [
     "CostMapData",
     "FixedResult",
     "FixedRoute",
+    "FixedStatus",
     "GoalSpec",
     "MilpSize",
     "ObstacleSet",

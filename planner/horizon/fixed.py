@@ -23,6 +23,7 @@ from __future__ import annotations
 
 import math
 from dataclasses import dataclass, field
+from enum import StrEnum
 from typing import Any
 
 import numpy as np
@@ -92,12 +93,22 @@ class FixedRoute:
                    StepOptions.from_dict(d["options"]))
 
 
+class FixedStatus(StrEnum):
+    """How the fixed-horizon solve ended."""
+
+    OPTIMAL = "optimal"
+    INCUMBENT = "incumbent"
+    """Stopped by the time limit with a solution."""
+    INFEASIBLE = "infeasible"
+    NO_SOLUTION = "no_solution"
+    """Stopped without a solution and without a proof (see ``mip_status``)."""
+
+
 @dataclass(frozen=True, eq=False)
 class FixedResult:
     """The fixed-horizon optimum (or the best incumbent by the time limit)."""
 
-    status: str
-    """'optimal', 'incumbent' (time limit with a solution), 'infeasible' or HiGHS's status."""
+    status: FixedStatus
     arrival_time: float | None
     """When the last waypoint is reached [s] (None without a solution)."""
     reach_steps: IntArray
@@ -113,29 +124,32 @@ class FixedResult:
     run_time: float
     """HiGHS's own run time [s]."""
     size: MilpSize
+    mip_status: str = ""
+    """HiGHS's model status text ('' when HiGHS was not run)."""
 
     @property
     def solved(self) -> bool:
         return self.arrival_time is not None
 
     def to_dict(self) -> dict[str, Any]:
-        return {"status": self.status, "arrival_time": enc_float(self.arrival_time),
+        return {"status": self.status.value, "arrival_time": enc_float(self.arrival_time),
                 "reach_steps": encode_array(self.reach_steps),
                 "positions": encode_array(self.positions),
                 "velocities": encode_array(self.velocities),
                 "accelerations": encode_array(self.accelerations), "dt": self.dt,
                 "horizon": self.horizon, "mip_gap": enc_float(self.mip_gap),
                 "objective": enc_float(self.objective), "nodes": self.nodes,
-                "run_time": self.run_time, "size": self.size.to_dict()}
+                "run_time": self.run_time, "size": self.size.to_dict(),
+                "mip_status": self.mip_status}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FixedResult:
-        return cls(str(d["status"]), dec_opt_float(d["arrival_time"]),
+        return cls(FixedStatus(d["status"]), dec_opt_float(d["arrival_time"]),
                    decode_array(d["reach_steps"]), decode_array(d["positions"]),
                    decode_array(d["velocities"]), decode_array(d["accelerations"]),
                    dec_float(d["dt"]), int(d["horizon"]), dec_opt_float(d["mip_gap"]),
                    dec_opt_float(d["objective"]), int(d["nodes"]), dec_float(d["run_time"]),
-                   MilpSize.from_dict(d["size"]))
+                   MilpSize.from_dict(d["size"]), str(d.get("mip_status", "")))
 
 
 def fixed_horizon_length(route: FixedRoute, path_length: float, slack: float = 1.3) -> int:
@@ -169,12 +183,12 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float =
     reach = reach_boxes(p0, v0, lim, h, n, floor if floor is not None and p0[2] >= floor
                         else None)
 
-    def failed(status: str) -> FixedResult:
+    def failed(status: FixedStatus) -> FixedResult:
         return FixedResult(status, None, -np.ones(n_w, dtype=np.int64), empty, empty,
                            np.zeros((n, d)), h, n, None, None, 0, 0.0, MilpSize())
 
     if reach.empty:
-        return failed("infeasible")
+        return failed(FixedStatus.INFEASIBLE)
     B = SparseBuilder()
     P, V, Acc, _ = add_motion(B, p0, v0, lim, reach, n, h, o.speed_sides, o.accel_sides,
                               o.smoothing)
@@ -182,7 +196,7 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float =
         B.add_cost(P[1:, 2], np.full(n, o.altitude_weight))
         B.offset -= o.altitude_weight * n * o.altitude_reference
     if floor is not None and p0[2] < floor - EPS:
-        return failed("infeasible")
+        return failed(FixedStatus.INFEASIBLE)
 
     # Reach binaries g[j, k], k = 1..N (columns -1 where w_j is out of reach at step k).
     ks = np.arange(1, n + 1)
@@ -191,7 +205,7 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float =
         ok = steps_near(reach, wps[j], eps)[1:]
         kk = ks[ok]
         if kk.size == 0:
-            return failed("infeasible")
+            return failed(FixedStatus.INFEASIBLE)
         cost = kk * h if j == n_w - 1 else 0.0
         g[j, kk] = B.add_cols(kk.size, 0.0, 1.0, cost=cost, integer=True)
     for j in range(n_w):
@@ -230,20 +244,20 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float =
         batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, np.full(n, KIND_TRAJ),
                                np.arange(n), o.prune, np.ones(len(obs), dtype=bool))
         if bool(np.any(batch["rec"])):
-            return failed("infeasible")
+            return failed(FixedStatus.INFEASIBLE)
         _, reason = separation(B, [batch], lo0, hi0, lo1, hi1, P, p0,
                                full((d,), -1, np.int64), np.zeros(2), n, o.numeric_margin,
                                o.prune, o.recovery_weight, d)
         if reason:
-            return failed("infeasible")
+            return failed(FixedStatus.INFEASIBLE)
     milp = B.assemble()
     size = MilpSize(milp.n_cols, int(milp.integer.sum()), milp.n_rows, int(milp.matrix.nnz))
     run = run_highs(milp, time_limit_s=time_limit_s, mip_rel_gap=o.mip_rel_gap, seed=o.seed)
     if run.x is None:
-        status = "infeasible" if run.infeasible else run.highs_status
+        status = FixedStatus.INFEASIBLE if run.infeasible else FixedStatus.NO_SOLUTION
         res = failed(status)
         return FixedResult(res.status, None, res.reach_steps, empty, empty, np.zeros((n, d)),
-                           h, n, None, None, run.nodes, run.run_time_s, size)
+                           h, n, None, None, run.nodes, run.run_time_s, size, run.highs_status)
     x = run.x
     pos = np.vstack([p0, x[P[1:]]])
     vel = np.vstack([v0, x[V[1:]]])
@@ -253,6 +267,7 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float =
         kk = np.flatnonzero(g[j] >= 0)
         steps[j] = int(kk[np.argmax(x[g[j, kk]])])
     return FixedResult(
-        "optimal" if run.optimal else "incumbent", float(steps[-1] * h), steps, pos, vel, acc,
-        h, n, run.gap, run.objective, run.nodes, run.run_time_s, size,
+        FixedStatus.OPTIMAL if run.optimal else FixedStatus.INCUMBENT, float(steps[-1] * h),
+        steps, pos, vel, acc, h, n, run.gap, run.objective, run.nodes, run.run_time_s, size,
+        run.highs_status,
     )
