@@ -162,9 +162,9 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     takeoff_alt = top.get("takeoff_altitude_m", _optional(as_float), None)
     if takeoff_alt is not None:
         _in_range(takeoff_alt, "takeoff_altitude_m", 0.5, 500.0)
-    budget = top.get("budget_s", _optional(as_float), None)
-    if budget is not None:
-        positive(budget, "budget_s")
+    budget_s = top.get("budget_s", _optional(as_float), None)
+    if budget_s is not None:
+        positive(budget_s, "budget_s")
     sp_rate = _in_range(top.get("setpoint_rate_hz", as_float, 20.0), "setpoint_rate_hz",
                         MIN_SETPOINT_RATE_HZ, MAX_RATE_HZ)
     st_rate = _in_range(top.get("state_rate_hz", as_float, 10.0), "state_rate_hz",
@@ -177,7 +177,7 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     return AgentConfig(
         uav_id=str(file_uav), scenario=scenario, mavlink_url=str(url), zenoh=zenoh, swarm=swarm,
         recording=recording, time_scale=time_scale, takeoff=takeoff,
-        takeoff_altitude_m=takeoff_alt, budget_s=budget, setpoint_rate_hz=sp_rate,
+        takeoff_altitude_m=takeoff_alt, budget_s=budget_s, setpoint_rate_hz=sp_rate,
         state_rate_hz=st_rate, link_timeout_s=link_timeout, connect_timeout_s=connect_timeout,
     )
 

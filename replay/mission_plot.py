@@ -20,12 +20,12 @@ import matplotlib.pyplot as plt
 import numpy as np
 
 from planner.fields import ScenarioError
+from planner.horizon import PlanStatus
 from planner.scenario import Scenario, load_scenario, scenario_from_dict
 from replay.plots import colour, draw_map
 
-STATUSES = ("optimal", "incumbent", "corridor", "brake")
-STATUS_COLOURS = {"optimal": "tab:green", "incumbent": "tab:olive", "corridor": "tab:orange",
-                  "brake": "tab:red"}
+STATUS_COLOURS = {PlanStatus.OPTIMAL: "tab:green", PlanStatus.INCUMBENT: "tab:olive",
+                  PlanStatus.CORRIDOR: "tab:orange", PlanStatus.BRAKE: "tab:red"}
 
 
 @dataclass
@@ -157,11 +157,12 @@ def plot_mission(trace: MissionTrace, out: Path) -> None:
 
     ax_st = fig.add_subplot(grid[1, 1])
     for row, uav in enumerate(trace.steps):
-        for status in STATUSES:
-            ts = [t for t, st, _ in trace.steps[uav] if st == status]
+        for status in PlanStatus:
+            ts = [t for t, st, _ in trace.steps[uav] if st == status.value]
             if ts:
                 ax_st.scatter(ts, [row] * len(ts), s=12, color=STATUS_COLOURS[status],
-                              label=status if row == 0 or status != "optimal" else None)
+                              label=status.value if row == 0 or status is not PlanStatus.OPTIMAL
+                              else None)
     ax_st.set_yticks(range(len(trace.steps)), list(trace.steps))
     ax_st.set_xlabel("t [s]")
     ax_st.set_title("resort used at each step")

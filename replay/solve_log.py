@@ -32,7 +32,7 @@ import numpy as np
 from comms.codec import to_json_obj
 from comms.messages import Message
 from comms.schema import schema_for
-from planner.horizon import ObstacleSet, StepInput, StepResult
+from planner.horizon import ObstacleSet, PlanStatus, StepInput, StepResult
 from planner.horizon.types import CostMapData
 from planner.mission import SolveEvent
 from planner.scenario import Scenario
@@ -84,7 +84,7 @@ SCHEMAS: dict[str, dict[str, Any]] = {
          "input": {"type": "object", "description": "StepInput.to_dict() with 'obstacles' "
                    "removed and each goal's 'cost_map' replaced by {'digest': ...}"},
          "result": {"type": "object", "description": "StepResult.to_dict()"},
-         "resort": {"enum": ["optimal", "incumbent", "corridor", "brake"]},
+         "resort": {"enum": [s.value for s in PlanStatus]},
          "source": {"type": "string"}}),
     "skein.ObstacleSet": _object_schema(
         "skein.ObstacleSet", "The obstacles (enlarged, terrain included) a solve saw.",
