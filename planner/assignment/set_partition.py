@@ -34,8 +34,8 @@ import scipy.sparse as sp
 
 from planner.assignment.columns import Columns
 from planner.assignment.mask_search import least_total_search
-from planner.assignment.problem import AssignmentInputError, InfeasibleError
-from planner.highs import MilpOutcome, solve_milp
+from planner.assignment.problem import AssignmentInputError, AssignmentStatus, InfeasibleError
+from planner.highs import MilpRun, MilpStatus, solve_milp
 
 #: Relative tolerance on times when comparing columns with a threshold.
 _RTOL = 1e-9
@@ -51,8 +51,8 @@ class PartitionSolution:
     """Chosen subset mask per UAV, with HiGHS's proof."""
 
     masks: tuple[int, ...]
-    #: "optimal" or "feasible" (stopped by the safety time limit with an incumbent).
-    status: str
+    #: FEASIBLE: stopped by the safety time limit with an incumbent.
+    status: AssignmentStatus
     #: Proven lower bound on the objective of formulation.md §2.
     lower_bound: float
     #: Columns in the largest MILP given to HiGHS.
@@ -78,7 +78,7 @@ def solve_set_partition(
     """
     pr = columns.problem
     if pr.n_wp == 0:
-        return PartitionSolution((0,) * pr.n_uav, "optimal", 0.0, 0, 0.0, "milp")
+        return PartitionSolution((0,) * pr.n_uav, AssignmentStatus.OPTIMAL, 0.0, 0, 0.0, "milp")
     _check_start(columns, start_masks)
     if pr.alpha == 0.0 and columns.metric:
         return _solve_makespan(columns, start_masks, seed, time_limit_s, tie_break)
@@ -147,7 +147,7 @@ def _min_makespan(
             return best, t_best, True, run_time, largest
         out = _cover_milp(uav, mask, n, m, np.zeros(uav.size), seed, time_limit_s)
         run_time += out.run_time_s
-        if out.status == "infeasible":
+        if out.status is MilpStatus.INFEASIBLE:
             return best, t_best, True, run_time, largest
         if out.x is None:
             break
@@ -172,7 +172,7 @@ def _solve_makespan(
         largest = max(largest, size)
     return PartitionSolution(
         masks=tuple(best),
-        status="optimal" if proven else "feasible",
+        status=AssignmentStatus.OPTIMAL if proven else AssignmentStatus.FEASIBLE,
         lower_bound=t_best if proven else waypoint_bound(columns),
         n_columns=largest,
         run_time_s=run_time,
@@ -243,12 +243,12 @@ def feasible_partition(
             seed=seed, time_limit_s=time_limit_s,
         )
     if out.x is None:
-        if out.status == "infeasible":
+        if out.status is MilpStatus.INFEASIBLE:
             raise InfeasibleError(
                 "assignment: no split of the waypoints between the UAVs keeps every "
                 "UAV's flight time within its endurance"
             )
-        raise InfeasibleError(f"assignment: HiGHS found no feasible split ({out.status})")
+        raise InfeasibleError(f"assignment: HiGHS found no feasible split ({out.highs_status})")
     return tuple(_shortcut(_picked(out, uav, mask), m))
 
 
@@ -311,19 +311,19 @@ def _solve_weighted(
         presolve=False,
     )
     if out.x is None:
-        if out.status == "infeasible":
+        if out.status is MilpStatus.INFEASIBLE:
             raise InfeasibleError("assignment: no feasible split of the waypoints")
         return PartitionSolution(
-            tuple(start), "feasible", max(t_floor, waypoint_bound(columns)), k,
+            tuple(start), AssignmentStatus.FEASIBLE, max(t_floor, waypoint_bound(columns)), k,
             run_time + out.run_time_s, "milp" if t_floor > 0 else "waypoint",
         )
     chosen = _shortcut(_picked(out, uav, mask), m)
     if _objective(columns, chosen) > upper:
         chosen = list(start)
-    proven = out.status == "optimal"
+    proven = out.status is MilpStatus.OPTIMAL
     return PartitionSolution(
         masks=tuple(chosen),
-        status="optimal" if proven else "feasible",
+        status=AssignmentStatus.OPTIMAL if proven else AssignmentStatus.FEASIBLE,
         lower_bound=min(max(out.dual_bound, t_floor), _objective(columns, chosen)),
         n_columns=k,
         run_time_s=run_time + out.run_time_s,
@@ -362,7 +362,7 @@ def _cover_milp(
     seed: int,
     time_limit_s: float,
     start: np.ndarray | None = None,
-) -> MilpOutcome:
+) -> MilpRun:
     """Eq. 6 as >= 1 and eq. 7 as <= 1 (a UAV may take no column: it stays home)."""
     bits = ((mask[:, None] >> np.arange(n)) & 1).astype(bool)
     a = _matrix(bits, uav, n, m, cost_rows=None)
@@ -402,7 +402,7 @@ def _matrix(
     )
 
 
-def _picked(out: MilpOutcome, uav: np.ndarray, mask: np.ndarray) -> list[tuple[int, int]]:
+def _picked(out: MilpRun, uav: np.ndarray, mask: np.ndarray) -> list[tuple[int, int]]:
     assert out.x is not None
     picked = np.nonzero(out.x[: uav.size] > 0.5)[0]
     return [(int(uav[j]), int(mask[j])) for j in picked]
