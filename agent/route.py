@@ -3,8 +3,9 @@
 Rules (notes in the live protocol): an assignment older than the epoch flown is
 ignored, the same epoch re-sent is a no-op, a newer one replaces the route with
 its waypoints minus those this UAV has already visited (in any epoch). A visit
-is the same test as the offline mission's (:meth:`planner.navigator.Navigator.check_visit`):
-the next waypoint within ε (∞-norm) plus :data:`planner.navigator.VISIT_SLACK_M`.
+is the offline mission's test (:func:`planner.navigator.visit_reached`, which
+:meth:`planner.navigator.Navigator.check_visit` uses): the next waypoint within ε
+(∞-norm) plus :data:`planner.navigator.VISIT_SLACK_M`.
 """
 
 from __future__ import annotations
@@ -17,7 +18,7 @@ import numpy as np
 from numpy.typing import ArrayLike
 
 from comms.messages import Assignment, Command
-from planner.navigator import VISIT_SLACK_M
+from planner.navigator import visit_reached
 
 
 class AssignmentOutcome(Enum):
@@ -40,7 +41,7 @@ class RouteState:
                  waypoint_tolerance_m: float) -> None:
         self.uav_id = uav_id
         self._positions = {w: np.asarray(p, dtype=np.float64) for w, p in waypoints.items()}
-        self.tolerance_m = float(waypoint_tolerance_m) + VISIT_SLACK_M
+        self.waypoint_tolerance_m = float(waypoint_tolerance_m)
         self.epoch = 0
         self.has_assignment = False
         self.command: Command | None = None
@@ -104,7 +105,7 @@ class RouteState:
         reached: list[str] = []
         while self._remaining and self.command is Command.FLY:
             w = self._remaining[0]
-            if float(np.max(np.abs(p - self._positions[w]))) > self.tolerance_m:
+            if not visit_reached(p, self._positions[w], self.waypoint_tolerance_m):
                 break
             self._remaining.pop(0)
             self._visited.append(w)

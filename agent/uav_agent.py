@@ -29,14 +29,11 @@ message stamps) and passes `now` to everything else. With ``time_scale`` s ≠ 1
 budget budget / s, and plans go out with ``dt_s`` = Δt / s so that every time in
 the messages is wall time.
 
-Modes (:class:`comms.AgentMode`): STARTING → TAKING_OFF (or IDLE while waiting for
-someone else to take off) → FLYING / HOLDING in offboard (STALLED: holding with
-waypoints left because planning missed its budget twice in a row); LANDING → LANDED
-on a land command; FAILSAFE when the link is lost or the autopilot leaves offboard.
-The leader treats STALLED and FAILSAFE that last as lost for tasking.
-From FAILSAFE the agent takes over again when the link is back and the vehicle
-is in the air holding (PX4's own failsafe); any other mode (a pilot's) it leaves
-alone.
+Decisions are :class:`agent.agent_core.AgentCore`'s (modes, route, visits, peers,
+obstacles, counters; no I/O): this module is the asyncio runtime around it, feeding it
+messages, telemetry and the time, and doing what it returns. The leader treats STALLED
+and FAILSAFE that last as lost for tasking. Recording goes through one
+:class:`agent.flight_recorder.AgentRecorder` (the null recorder when not recording).
 """
 
 from __future__ import annotations
@@ -44,94 +41,57 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
-import math
 import time
-from collections import deque
-from collections.abc import Callable
-from dataclasses import dataclass
 from datetime import UTC, datetime
 from pathlib import Path
-from typing import Any
-
-import numpy as np
 
 from agent.agent_config import AgentConfig, AgentConfigError
+from agent.agent_core import (
+    Action,
+    AgentCore,
+    AgentCounters,
+    AssignmentRecord,
+    BringUp,
+    Control,
+    CoreSettings,
+    Outbox,
+    VisitRecord,
+)
+from agent.flight_recorder import AgentRecorder, NullRecorder, open_recorder
 from agent.peers import PeerTable
-from agent.planning_worker import PlanJob, PlanningWorker, PlanOutcome
-from agent.route import AssignmentOutcome, RouteState
+from agent.planning_worker import PlanningWorker, PlanOutcome
+from agent.route import RouteState
 from agent.sdnotify import SdNotifier
-from agent.setpoint_stream import GapMeter, PlanTrack, compose_setpoint, sanitise_velocity
-from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError, VehicleTelemetry
+from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError
 from agent.visit_book import VisitBook
 from comms.codec import DropReason
 from comms.keys import KeyKind
 from comms.messages import (
     AgentMode,
-    AgentStatus,
     Assignment,
-    Command,
+    Message,
     ObstacleDiscovered,
     PlannedHorizon,
-    PlanStatus,
     UavState,
     WaypointVisited,
 )
-from comms.obstacles import ObstacleMessageError, geometry_of, polytope_of
 from comms.session import CommsError, Received, SwarmSession
 from planner.frames import Vector3
-from planner.geometry import Polytope
-from planner.horizon import PlanStatus as StepStatus
-from planner.mission import SolveEvent
-from planner.navigator import newly_seen
 from planner.scenario import Scenario
 
 _log = logging.getLogger(__name__)
 
-STALL_GRACE = 1.25
-"""A step is an overrun when it is not back within this × its wall budget (capped at Δt):
-HiGHS stops at the budget, the fallbacks and the decoding need a little more."""
-STALL_STEPS = 2
-"""Overruns in a row that command hold."""
-OFFBOARD_GRACE_S = 2.0
-"""After entering offboard, how long [s, wall] the flight mode may still read otherwise."""
-RECOVERY_RETRY_S = 1.0
-"""Between two attempts to take over again after a failsafe [s, wall]."""
 STATUS_PERIOD_S = 1.0
 WORKER_HANG_S = 10.0
 """A planning step running longer than this [s, wall] (and 10 Δt) stops the watchdog."""
 CONTROL_HANG_S = 2.0
 """No control tick for this long [s, wall] stops the watchdog."""
-SOLVE_TIMES_KEPT = 100_000
 RECORD_FLUSH_S = 2.0
 """At exit, how long to wait for the solves still queued for the recorder [s]."""
 
 
 class _StopRequested(Exception):
     """Raised in the task group's body to end the agent cleanly."""
-
-
-@dataclass(frozen=True)
-class AgentCounters:
-    """What an agent did so far (for tests, benches and the status message)."""
-
-    plan_steps: int
-    fallbacks: int
-    overruns: int
-    late_results: int
-    failed_steps: int
-    solve_times_s: tuple[float, ...]
-    setpoints_sent: int
-    setpoints_zeroed: int
-    setpoints_clipped: int
-    max_setpoint_gap_s: float | None
-    states_published: int
-    visits: tuple[str, ...]
-    obstacles_reported: tuple[str, ...]
-    assignments_accepted: int
-    assignments_ignored: int
-    dropped_messages: int
-    link_losses: int
-    recoveries: int
 
 
 def recording_path(template: Path, uav_id: str, unix_s: float) -> Path:
@@ -164,65 +124,21 @@ class UavAgent:
         self.dim = scenario.dim
         self.dt_wall_s = scenario.planning.dt / config.time_scale
         self.budget_wall_s = _budget_wall_s(config, scenario)
-        self.horizon = scenario.planning.horizon
         self.notifier = notifier if notifier is not None else SdNotifier(None)
-        v = self.vehicle_spec
-        self.limits = SpeedLimits(v.v_max, v.climb_max if self.dim == 3 else None,
-                                  v.descent_max if self.dim == 3 else None)
-        self.route = RouteState(self.uav_id, {w.id: w.position for w in scenario.waypoints},
-                                scenario.planning.waypoint_tolerance)
-        self.peers = PeerTable(self.uav_id, self.dim, stale_s=max(3.0, 3 * self.dt_wall_s))
-        self.known_visits = VisitBook((v.id for v in scenario.vehicles),
-                                      (w.id for w in scenario.waypoints))
-        enlarged = scenario.enlarged_obstacles()
-        self._scenario_obstacles = {o.id: o for o in enlarged if o.id}
-        self._unknown = [o for o in enlarged if not o.known]
-        self._known_ids = {o.id for o in enlarged if o.known}
-        self._pending_obstacles: list[Polytope] = []
-        self._reported: list[str] = []
+        self.core = AgentCore(scenario, self.uav_id, CoreSettings(
+            dt_wall_s=self.dt_wall_s, budget_wall_s=self.budget_wall_s,
+            time_scale=config.time_scale, setpoint_rate_hz=config.setpoint_rate_hz,
+            link_timeout_s=config.link_timeout_s))
         self.worker: PlanningWorker | None = None
         self.session: SwarmSession | None = None
         self.vehicle: MavsdkVehicle | None = None
-        self._recorder: Any = None
+        self.recorder: AgentRecorder = NullRecorder()
         self.recording_path: Path | None = None
 
-        self._base_mode = AgentMode.STARTING
-        self._detail = ""
-        self._stalled = False
-        self._link_lost = False
-        self._in_offboard = False
-        self._offboard_since = -math.inf
-        self._next_recovery = -math.inf
-        self._pending_land = False
-        self._reset_warm = False
-        self._hold_up_m: float | None = None
-        self._track: PlanTrack | None = None
         self._inflight: asyncio.Future[PlanOutcome] | None = None
-        self._replan: asyncio.Event | None = None
-        self._t_start = 0.0
+        self._replan = asyncio.Event()
         self._last_control_tick: float | None = None
-        self._prev_tick: float | None = None
-        self._skipped_check = False
         self._bringing_up = True
-        self._step = 0
-
-        self._gap = GapMeter()
-        self._plan_steps = 0
-        self._fallbacks = 0
-        self._overruns = 0
-        self._consecutive_overruns = 0
-        self._late = 0
-        self._failed = 0
-        self._solve_times: deque[float] = deque(maxlen=SOLVE_TIMES_KEPT)
-        self._max_solve: float | None = None
-        self._last_status: PlanStatus | None = None
-        self._sent = 0
-        self._zeroed = 0
-        self._clipped = 0
-        self._states = 0
-        self._accepted = 0
-        self._link_losses = 0
-        self._recoveries = 0
         self._last_sd_status = ""
         self.control_hang_s = CONTROL_HANG_S
         self.worker_hang_s = max(WORKER_HANG_S, 10 * self.dt_wall_s)
@@ -230,39 +146,34 @@ class UavAgent:
     # ---- what others see -------------------------------------------------------------
 
     @property
+    def limits(self) -> SpeedLimits:
+        return self.core.limits
+
+    @property
+    def route(self) -> RouteState:
+        return self.core.route
+
+    @property
+    def peers(self) -> PeerTable:
+        return self.core.peers
+
+    @property
+    def known_visits(self) -> VisitBook:
+        return self.core.known_visits
+
+    @property
     def mode(self) -> AgentMode:
-        if self._base_mode is AgentMode.FLYING:
-            if self._stalled:
-                return AgentMode.STALLED
-            return AgentMode.FLYING if self.route.flying else AgentMode.HOLDING
-        return self._base_mode
+        return self.core.mode
 
     @property
     def detail(self) -> str:
-        if self._base_mode is AgentMode.FLYING:
-            if self._stalled:
-                return "planning stalled: holding"
-            if self.route.command is Command.HOLD:
-                return "commanded to hold"
-            if not self.route.has_assignment:
-                return "no assignment: holding"
-            if not self.route.remaining:
-                return "route done: holding"
-        return self._detail
+        return self.core.detail
+
+    def _dropped(self) -> int:
+        return self.session.decoder.dropped if self.session is not None else 0
 
     def counters(self) -> AgentCounters:
-        dropped = self.session.decoder.dropped if self.session is not None else 0
-        return AgentCounters(
-            plan_steps=self._plan_steps, fallbacks=self._fallbacks, overruns=self._overruns,
-            late_results=self._late, failed_steps=self._failed,
-            solve_times_s=tuple(self._solve_times), setpoints_sent=self._sent,
-            setpoints_zeroed=self._zeroed, setpoints_clipped=self._clipped,
-            max_setpoint_gap_s=self._gap.max_gap_s, states_published=self._states,
-            visits=self.route.visited, obstacles_reported=tuple(self._reported),
-            assignments_accepted=self._accepted, assignments_ignored=self.route.ignored_older,
-            dropped_messages=dropped, link_losses=self._link_losses,
-            recoveries=self._recoveries,
-        )
+        return self.core.snapshot(self._dropped())
 
     # ---- lifetime --------------------------------------------------------------------
 
@@ -270,12 +181,16 @@ class UavAgent:
         """Connect, fly, and on `stop` leave the vehicle holding. Raises on fatal errors
         (no autopilot, a task that failed); the caller (systemd) restarts."""
         loop = asyncio.get_running_loop()
-        self._t_start = loop.time()
+        self.core.start(loop.time())
         self._replan = asyncio.Event()
         stop = stop if stop is not None else asyncio.Event()
-        self._open_recorder()
+        if self.config.recording is not None:
+            self.recording_path = recording_path(self.config.recording, self.uav_id,
+                                                 time.time())
+        self.recorder = open_recorder(self.recording_path, self.scenario, self.uav_id)
         self.worker = PlanningWorker(self.scenario, self.uav_id, self.budget_wall_s,
-                                     on_solve=self._record_solve if self._recorder else None)
+                                     on_solve=self.recorder.solve if self.recorder.enabled
+                                     else None)
         try:
             # The cost maps first: the leader only counts an agent announced once it can
             # plan in time (over terrain they take seconds to build).
@@ -299,8 +214,7 @@ class UavAgent:
             self.worker.close()
             if not self.worker.flush_records(RECORD_FLUSH_S):
                 _log.warning("%s: solves still being recorded at exit", self.uav_id)
-            if self._recorder is not None:
-                self._record(self._recorder.close)
+            self.recorder.close()
             self.notifier.close()
 
     async def _run_tasks(self, stop: asyncio.Event) -> None:
@@ -323,40 +237,37 @@ class UavAgent:
         vehicle = self.vehicle
         if vehicle is None:
             return
-        if self._in_offboard and not self._link_lost:
+        if self.core.in_offboard and not self.core.link_lost:
             with contextlib.suppress(VehicleError, TimeoutError):
                 async with asyncio.timeout(3.0):
                     await vehicle.hold(wait=False)
-        self._in_offboard = False
-        self._base_mode = AgentMode.HOLDING if vehicle.telemetry.in_air else self._base_mode
-        self._detail = "agent stopped"
+        self.core.stopped(vehicle.telemetry.in_air)
         self._publish_status()
 
-    # ---- recording -------------------------------------------------------------------
+    # ---- what the core asks for ------------------------------------------------------
 
-    def _open_recorder(self) -> None:
-        if self.config.recording is None:
-            return
-        from replay.solve_log import SolveRecorder
-
-        path = recording_path(self.config.recording, self.uav_id, time.time())
-        path.parent.mkdir(parents=True, exist_ok=True)
-        self.recording_path = path
-        self._recorder = SolveRecorder.open(path, self.scenario, source="skein agent",
-                                            uav_id=self.uav_id)
-
-    def _record_solve(self, event: SolveEvent, stamp_ns: int) -> None:
-        """In the worker thread: the solve's record, logged at the step's Unix time."""
-        recorder = self._recorder
-        if recorder is not None:
-            recorder.solve(event, t_ns=stamp_ns)
-
-    def _record(self, fn: Callable[..., Any], *args: Any, **kwargs: Any) -> None:
-        try:
-            fn(*args, **kwargs)
-        except (OSError, RuntimeError, ValueError, TypeError) as exc:
-            _log.error("recording failed (flight goes on): %r", exc)
-            self._recorder = None
+    def _do(self, out: Outbox, rx: Received | None = None) -> None:
+        """Carry out what the core returned (`rx`: the message it answers)."""
+        for level, line in out.log:
+            _log.log(level, "%s", line)
+        if rx is not None and out.record_received:
+            self.recorder.received(rx.key, rx.message, time.time_ns())
+        if rx is not None and out.dropped is not None and self.session is not None:
+            self.session.decoder.count_drop(rx.key, rx.message.SCHEMA_NAME,
+                                            DropReason.BAD_VALUE, out.dropped)
+        for record in out.records:
+            if isinstance(record, VisitRecord):
+                self.recorder.visit(self.uav_id, record.waypoint_id, record.mission_s,
+                                    time.time_ns())
+            elif isinstance(record, AssignmentRecord):
+                self.recorder.assignment({self.uav_id: record.route}, time.time_ns(),
+                                         record.method)
+        for message in out.publish:
+            self._publish(message)
+        if out.status_now:
+            self._publish_status()
+        if out.replan:
+            self._replan.set()
 
     # ---- zenoh -----------------------------------------------------------------------
 
@@ -369,7 +280,7 @@ class UavAgent:
         session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), self._on_state)
         session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), self._on_visit)
 
-    def _publish(self, message: Any) -> None:
+    def _publish(self, message: Message) -> None:
         if self.session is None:
             return
         try:
@@ -377,84 +288,30 @@ class UavAgent:
         except CommsError as exc:
             _log.warning("publish failed: %s", exc)
 
-    def _received(self, rx: Received) -> None:
-        if self._recorder is not None:
-            self._record(self._recorder.received, rx.key, rx.message, time.time_ns())
+    def _now(self) -> float:
+        return asyncio.get_running_loop().time()
 
     def _on_assignment(self, rx: Received) -> None:
-        self._received(rx)
-        msg = rx.message
-        if not isinstance(msg, Assignment):
-            return
-        if msg.uav_id == self.uav_id:
-            self.known_visits.note_assignment(msg)  # whatever its epoch: visits are facts
-        decision = self.route.apply(msg)
-        if decision.outcome is not AssignmentOutcome.ACCEPTED:
-            if decision.outcome is not AssignmentOutcome.SAME_EPOCH:
-                _log.info("%s: assignment %s (%s)", self.uav_id, decision.outcome.value,
-                          decision.detail)
-            return
-        self._accepted += 1
-        if self._recorder is not None:
-            self._record(self._recorder.assignment, {self.uav_id: self.route.remaining},
-                         t_ns=time.time_ns(), method=f"epoch {msg.mission_epoch} "
-                                                     f"{msg.command.value}")
-        _log.info("%s: epoch %d, %s %s", self.uav_id, msg.mission_epoch, msg.command.value,
-                  " ".join(self.route.remaining) or "-")
-        if msg.command is Command.LAND:
-            self._pending_land = True
-        if not self.route.flying:
-            self._track = None
-        if self._replan is not None:
-            self._replan.set()
+        if isinstance(rx.message, Assignment):
+            self._do(self.core.on_assignment(rx.message, self._now()), rx)
 
     def _on_obstacle(self, rx: Received) -> None:
-        msg = rx.message
-        if not isinstance(msg, ObstacleDiscovered) or msg.reporter_id == self.uav_id:
-            return
-        self._received(rx)
-        if msg.obstacle_id in self._known_ids:
-            return
-        try:
-            obstacle = polytope_of(msg, self.dim, self.scenario.safety_margin,
-                                   self._scenario_obstacles)
-        except ObstacleMessageError as exc:
-            if self.session is not None:
-                self.session.decoder.count_drop(rx.key, msg.SCHEMA_NAME, DropReason.BAD_VALUE,
-                                                str(exc))
-            return
-        self._learn(obstacle)
+        if isinstance(rx.message, ObstacleDiscovered):
+            self._do(self.core.on_obstacle(rx.message, self._now()), rx)
 
     def _on_plan(self, rx: Received) -> None:
-        if isinstance(rx.message, PlannedHorizon) and rx.message.uav_id != self.uav_id:
-            self._received(rx)
-            self.peers.add_plan(rx.message, time.time())
+        if isinstance(rx.message, PlannedHorizon):
+            self._do(self.core.on_plan(rx.message, self._now()), rx)
 
     def _on_state(self, rx: Received) -> None:
-        # Not recorded: the peers' states are in their own recordings, and what a solve
-        # used of them is in its record (the others' positions).
-        if isinstance(rx.message, UavState) and rx.message.uav_id != self.uav_id:
-            self.peers.add_state(rx.message, time.time())
-            self.known_visits.note_state(rx.message)
+        if isinstance(rx.message, UavState):
+            self._do(self.core.on_state(rx.message, self._now()), rx)
 
     def _on_visit(self, rx: Received) -> None:
-        # Not recorded either: a visit report changes no solve, only what this agent's
-        # state tells a restarted leader.
-        if isinstance(rx.message, WaypointVisited) and rx.message.uav_id != self.uav_id:
-            self.known_visits.note_report(rx.message)
-
-    def _learn(self, obstacle: Polytope) -> None:
-        self._known_ids.add(obstacle.id)
-        self._pending_obstacles.append(obstacle)
-        if self._replan is not None:
-            self._replan.set()
+        if isinstance(rx.message, WaypointVisited):
+            self._do(self.core.on_visit(rx.message, self._now()), rx)
 
     # ---- the control loop (the only task that commands the vehicle) -------------------
-
-    def _mission_s(self, now: float | None = None) -> float:
-        """Scenario seconds since the agent started (wall time × time scale)."""
-        t = asyncio.get_running_loop().time() if now is None else now
-        return (t - self._t_start) * self.config.time_scale
 
     def _vehicle(self) -> MavsdkVehicle:
         if self.vehicle is None:
@@ -479,94 +336,54 @@ class UavAgent:
 
     async def _bring_up(self) -> None:
         vehicle = self._vehicle()
+        core = self.core
         tel = await vehicle.wait_for(
             lambda t: t.position_enu_m is not None and t.in_air is not None
             and t.armed is not None, self.config.connect_timeout_s, "first telemetry")
-        if tel.in_air:
-            self._detail = "took over a vehicle in the air"
-        elif self.config.takeoff:
-            self._base_mode = AgentMode.TAKING_OFF
+        how = core.bring_up(tel, self.config.takeoff)
+        if how is BringUp.TAKE_OFF:
             ground_up = tel.position_enu_m[2] if tel.position_enu_m is not None else 0.0
             await vehicle.arm()
             altitude = await vehicle.takeoff(altitude_m=self.config.takeoff_altitude_m)
-            self._hold_up_m = ground_up + altitude
-        else:
-            self._base_mode = AgentMode.IDLE
-            self._detail = "on the ground: waiting for take-off"
+            core.hold_up_m = ground_up + altitude
+        elif how is BringUp.WAIT:
             while not vehicle.telemetry.in_air:
                 await asyncio.sleep(0.1)
-        if self._hold_up_m is None:
+        if core.hold_up_m is None:
             position = vehicle.telemetry.position_enu_m
-            self._hold_up_m = position[2] if position is not None else None
+            core.hold_up_m = position[2] if position is not None else None
         await self._start_offboard()
 
     async def _start_offboard(self) -> None:
         vehicle = self._vehicle()
-        loop = asyncio.get_running_loop()
-        await vehicle.start_offboard(self._hold_setpoint(vehicle.telemetry))
-        self._in_offboard = True
-        self._offboard_since = loop.time()
-        self._gap.pause()
-        self._base_mode = AgentMode.FLYING
-        self._detail = ""
-        self._reset_warm = True
-        self._stalled = False
-        self._consecutive_overruns = 0
-        if self._replan is not None:
-            self._replan.set()
-
-    def _hold_setpoint(self, tel: VehicleTelemetry) -> Vector3:
-        up = tel.position_enu_m[2] if tel.position_enu_m is not None else None
-        return sanitise_velocity(compose_setpoint(None, self.dim, up, self._hold_up_m),
-                                 self.limits)[0]
+        await vehicle.start_offboard(self.core.hold_setpoint(vehicle.telemetry))
+        self._do(self.core.offboard_started(self._now()))
 
     async def _control_tick(self, now: float) -> None:
         vehicle = self._vehicle()
-        # After a tick that came late (this process starved), the telemetry queued meanwhile
-        # has not been read yet: look at the link again on the next tick, not now.
-        late = self._prev_tick is not None and \
-            now - self._prev_tick > self.config.link_timeout_s / 2 and not self._skipped_check
-        self._prev_tick = now
-        self._skipped_check = late
-        if not late and vehicle.link_age_s(now) > self.config.link_timeout_s:
-            await self._link_down(now)
-            return
-        tel = vehicle.telemetry
-        if self._link_lost:
-            self._link_lost = False
-            _log.warning("%s: MAVLink link back", self.uav_id)
-        if self._base_mode is AgentMode.FAILSAFE:
-            await self._try_recover(tel, now)
-            if self._base_mode is AgentMode.FAILSAFE:
+        control = self.core.control_tick(now, time.time_ns(), vehicle.link_age_s(now),
+                                         vehicle.telemetry)
+        self._do(control.out)
+        await self._act(control, now)
+
+    async def _act(self, control: Control, now: float) -> None:
+        core = self.core
+        if control.action is Action.SEND:
+            await self._send(control.setpoint, now)
+            if control.pause_gap:
+                core.gap.pause()
+        elif control.action is Action.RECOVER:
+            try:
+                await self._start_offboard()
+            except VehicleError as exc:
+                core.recovery_failed(str(exc))
+        elif control.action is Action.LAND:
+            try:
+                await self._vehicle().land(wait=False)
+            except VehicleError as exc:
+                self._do(core.land_refused(str(exc)))
                 return
-        if self._pending_land:
-            await self._land()
-            return
-        if self._base_mode is AgentMode.LANDING:
-            if tel.landed_state == "ON_GROUND":
-                self._base_mode = AgentMode.LANDED
-                self._detail = "landed"
-            return
-        if not self._in_offboard:
-            return
-        if tel.flight_mode != "OFFBOARD" and now - self._offboard_since > OFFBOARD_GRACE_S:
-            self._failsafe(f"autopilot left offboard (mode {tel.flight_mode})")
-            self._in_offboard = False
-            return
-        position = tel.position_enu_m
-        if position is None:
-            return
-        here = np.asarray(position[: self.dim], dtype=np.float64)
-        self._check_visits(here)
-        self._detect_obstacles(here)
-        planned = None
-        if self.mode is AgentMode.FLYING and self._track is not None:
-            planned = self._track.velocity_at(now + 1.0 / self.config.setpoint_rate_hz)
-        setpoint, what = sanitise_velocity(
-            compose_setpoint(planned, self.dim, position[2], self._hold_up_m), self.limits)
-        self._zeroed += what == "zeroed"
-        self._clipped += what == "clipped"
-        await self._send(setpoint, now)
+            core.landing()
 
     async def _send(self, setpoint: Vector3, now: float) -> None:
         try:
@@ -574,101 +391,16 @@ class UavAgent:
         except VehicleError as exc:
             _log.warning("%s: setpoint not sent: %s", self.uav_id, exc)
             return
-        self._sent += 1
-        self._gap.mark(now)
-        if self._recorder is not None:
-            status = self._last_status.value if self.mode is AgentMode.FLYING and \
-                self._last_status is not None else "hold"
-            self._record(self._recorder.setpoint, self.uav_id, time.time_ns(),
-                         setpoint[: self.dim] if self.dim == 2 else setpoint, status)
-
-    async def _link_down(self, now: float) -> None:
-        if not self._link_lost:
-            self._link_lost = True
-            self._link_losses += 1
-            self._failsafe(f"MAVLink link lost (no telemetry for "
-                           f"{self._vehicle().link_age_s(now):.1f} s)")
-            _log.warning("%s: %s", self.uav_id, self._detail)
-        if self._in_offboard:
-            # Whatever MAVSDK keeps re-sending must be zero, not the last planned velocity.
-            await self._send((0.0, 0.0, 0.0), now)
-            self._gap.pause()
-
-    def _failsafe(self, why: str) -> None:
-        if self._base_mode in (AgentMode.LANDING, AgentMode.LANDED):
-            return
-        self._base_mode = AgentMode.FAILSAFE
-        self._detail = why
-        self._track = None
-        self._publish_status()
-
-    async def _try_recover(self, tel: VehicleTelemetry, now: float) -> None:
-        if now < self._next_recovery:
-            return
-        self._next_recovery = now + RECOVERY_RETRY_S
-        if not (tel.in_air and tel.armed):
-            self._detail = "vehicle not in the air: not taking over"
-            return
-        if tel.flight_mode not in ("HOLD", "OFFBOARD"):
-            self._detail = f"autopilot in {tel.flight_mode}: not taking over"
-            return
-        try:
-            await self._start_offboard()
-        except VehicleError as exc:
-            self._base_mode = AgentMode.FAILSAFE
-            self._detail = f"taking over again failed: {exc}"
-            return
-        self._recoveries += 1
-        _log.warning("%s: back in offboard after a failsafe", self.uav_id)
-
-    async def _land(self) -> None:
-        self._pending_land = False
-        self._track = None
-        self._in_offboard = False
-        self._gap.pause()
-        try:
-            await self._vehicle().land(wait=False)
-        except VehicleError as exc:
-            self._failsafe(f"land refused: {exc}")
-            return
-        self._base_mode = AgentMode.LANDING
-        self._detail = "landing"
-
-    def _check_visits(self, here: np.ndarray) -> None:
-        for waypoint in self.route.check_visits(here):
-            _log.info("%s: visited %s", self.uav_id, waypoint)
-            self.known_visits.note(self.uav_id, waypoint)
-            if self._recorder is not None:
-                now_ns = time.time_ns()
-                self._record(self._recorder.visit, self.uav_id, waypoint,
-                             self._mission_s(), t_ns=now_ns)
-            self._publish(WaypointVisited(
-                uav_id=self.uav_id, waypoint_id=waypoint, mission_epoch=self.route.epoch,
-                stamp_ns=time.time_ns(), position_enu_m=tuple(here)))
-        if not self.route.flying:
-            self._track = None
-
-    def _detect_obstacles(self, here: np.ndarray) -> None:
-        if self.worker is None or not self._unknown:
-            return
-        candidates = [o for o in self._unknown if o.id not in self._known_ids]
-        if not candidates:
-            return
-        for obstacle in newly_seen(candidates, here, self.scenario.sensor_range,
-                                   self.worker.world):
-            _log.info("%s: discovered %s", self.uav_id, obstacle.id)
-            self._reported.append(obstacle.id)
-            self._learn(obstacle)
-            self._publish(ObstacleDiscovered(
-                reporter_id=self.uav_id, obstacle_id=obstacle.id,
-                obstacle_map_version=self.worker.world.version, stamp_ns=time.time_ns(),
-                geometry=geometry_of(obstacle)))
+        self.core.setpoint_sent(now)
+        self.recorder.setpoint(self.uav_id, time.time_ns(),
+                               setpoint[: self.dim] if self.dim == 2 else setpoint,
+                               self.core.setpoint_status)
 
     # ---- planning ----------------------------------------------------------------------
 
     async def _planning_loop(self) -> None:
         loop = asyncio.get_running_loop()
-        replan = self._replan if self._replan is not None else asyncio.Event()
+        replan = self._replan
         period = self.dt_wall_s
         next_t = loop.time()
         while True:
@@ -683,112 +415,41 @@ class UavAgent:
             next_t = base + period
             await self._plan_once(now)
 
-    def _can_plan(self) -> bool:
-        return (self._base_mode is AgentMode.FLYING and self.route.flying
-                and not self._link_lost and self.worker is not None)
-
     async def _plan_once(self, now: float) -> None:
         worker = self.worker
-        if not self._can_plan() or worker is None:
-            self._consecutive_overruns = 0
-            self._stalled = False
+        if worker is None:
             return
-        if self._inflight is not None and not self._inflight.done():
-            self._overrun("the previous step is still running")
+        core = self.core
+        busy = self._inflight is not None and not self._inflight.done()
+        job, out = core.plan_job(now, time.time(), self._vehicle().telemetry, busy=busy,
+                                 deadline=time.perf_counter() + self.budget_wall_s)
+        self._do(out)
+        if job is None:
             return
-        tel = self._vehicle().telemetry
-        if tel.position_enu_m is None or tel.velocity_enu_m_s is None:
-            return
-        unix_now = time.time()
-        job = PlanJob(
-            step=self._step,
-            t_s=self._mission_s(now),
-            position=np.asarray(tel.position_enu_m[: self.dim], dtype=np.float64),
-            velocity=np.asarray(tel.velocity_enu_m_s[: self.dim], dtype=np.float64),
-            route=self.route.remaining,
-            others=tuple(self.peers.other_plans(unix_now, self.dt_wall_s, self.horizon,
-                                                unix_now)),
-            new_obstacles=tuple(self._pending_obstacles),
-            reset_warm=self._reset_warm,
-            deadline=time.perf_counter() + self.budget_wall_s,
-            stamp_ns=round(unix_now * 1e9),
-        )
-        self._pending_obstacles = []
-        self._reset_warm = False
-        self._step += 1
-        stamp_ns = job.stamp_ns
         future = worker.submit(job)
         self._inflight = future
-        deadline = min(self.dt_wall_s, self.budget_wall_s * STALL_GRACE)
+        timeout = core.step_timeout_s
         try:
-            async with asyncio.timeout(deadline):
+            async with asyncio.timeout(timeout):
                 outcome = await asyncio.shield(future)
         except TimeoutError:
-            self._overrun(f"step {job.step} not back within {deadline * 1e3:.0f} ms")
+            self._do(core.overrun(f"step {job.step} not back within {timeout * 1e3:.0f} ms"))
             future.add_done_callback(self._late_result)
             return
         except (ValueError, RuntimeError, ArithmeticError) as exc:
             self._inflight = None
-            self._failed += 1
-            _log.error("%s: planning step %d failed: %r", self.uav_id, job.step, exc)
-            self._overrun(f"step {job.step} failed: {type(exc).__name__}")
+            self._do(core.step_failed(job.step, exc))
             return
         self._inflight = None
-        self._apply(outcome, now, stamp_ns)
-
-    def _note_solve(self, solve_s: float) -> None:
-        self._solve_times.append(solve_s)
-        self._max_solve = solve_s if self._max_solve is None else max(self._max_solve, solve_s)
-
-    def _overrun(self, why: str) -> None:
-        self._overruns += 1
-        self._consecutive_overruns += 1
-        if self._consecutive_overruns >= STALL_STEPS and not self._stalled:
-            self._stalled = True
-            self._track = None
-            _log.warning("%s: planning stalled (%s): holding", self.uav_id, why)
+        self._do(core.on_outcome(outcome, now))
 
     def _late_result(self, future: asyncio.Future[PlanOutcome]) -> None:
         if self._inflight is future:
             self._inflight = None
         if future.cancelled():
             return
-        exc = future.exception()
-        if exc is not None:
-            self._failed += 1
-            _log.error("%s: a late planning step failed: %r", self.uav_id, exc)
-            return
-        self._late += 1
-        self._note_solve(future.result().solve_s)
-
-    def _apply(self, outcome: PlanOutcome, t0: float, stamp_ns: int) -> None:
-        result = outcome.result
-        self._consecutive_overruns = 0
-        if self._stalled:
-            self._stalled = False
-            _log.warning("%s: planning keeps time again", self.uav_id)
-        self._plan_steps += 1
-        self._note_solve(outcome.solve_s)
-        status = PlanStatus(result.status.value)
-        self._last_status = status
-        self._fallbacks += result.status is not StepStatus.OPTIMAL
-        if self.mode is not AgentMode.FLYING:
-            return
-        if outcome.job.route[:1] != self.route.remaining[:1]:
-            # A waypoint was reached during the solve: plan again for the new one now.
-            if self._replan is not None:
-                self._replan.set()
-        else:
-            self._track = PlanTrack(t0, self.dt_wall_s, result.velocities)
-        try:
-            plan = PlannedHorizon.from_arrays(
-                positions_enu_m=result.positions, velocities_enu_m_s=result.velocities,
-                uav_id=self.uav_id, stamp_ns=stamp_ns, mission_epoch=self.route.epoch,
-                plan_step=outcome.job.step, dt_s=self.dt_wall_s, status=status)
-        except ValueError as exc:
-            _log.error("%s: plan not published: %s", self.uav_id, exc)
-            return
-        self._publish(plan)
+        error = future.exception()
+        self._do(self.core.late_result(None if error is not None else future.result(), error))
 
     # ---- publications ------------------------------------------------------------------
 
@@ -805,26 +466,12 @@ class UavAgent:
         vehicle = self.vehicle
         if vehicle is None:
             return
-        tel = vehicle.telemetry
-        if tel.position_enu_m is None or tel.velocity_enu_m_s is None:
-            return
-        position = tuple(tel.position_enu_m[: self.dim])
-        velocity = tuple(tel.velocity_enu_m_s[: self.dim])
-        stamp = time.time_ns()
-        try:
-            state = UavState(
-                uav_id=self.uav_id, stamp_ns=stamp, mission_epoch=self.route.epoch,
-                mode=self.mode, position_enu_m=position, velocity_enu_m_s=velocity,
-                next_waypoint_index=self.route.next_index, next_waypoint_id=self.route.next_id,
-                visited_waypoint_ids=self.route.visited,
-                known_visits=self.known_visits.groups())
-        except ValueError as exc:  # e.g. NaN telemetry before the estimator converged
-            _log.debug("state not published: %s", exc)
+        state = self.core.state_message(vehicle.telemetry, time.time_ns())
+        if state is None:
             return
         self._publish(state)
-        self._states += 1
-        if self._recorder is not None:
-            self._record(self._recorder.state, self.uav_id, stamp, position, velocity)
+        self.recorder.state(self.uav_id, state.stamp_ns, state.position_enu_m,
+                            state.velocity_enu_m_s)
 
     async def _status_loop(self) -> None:
         while True:
@@ -832,22 +479,8 @@ class UavAgent:
             await asyncio.sleep(STATUS_PERIOD_S)
 
     def _publish_status(self) -> None:
-        def capped(x: float | None) -> float | None:
-            return None if x is None else min(x, 3600.0)
-
-        detail = self.detail[:256]
-        status = AgentStatus(
-            uav_id=self.uav_id, stamp_ns=time.time_ns(), mode=self.mode,
-            mission_epoch=self.route.epoch, plan_step=self._plan_steps,
-            last_plan_status=self._last_status,
-            last_solve_s=capped(self._solve_times[-1] if self._solve_times else None),
-            max_solve_s=capped(self._max_solve), max_setpoint_gap_s=capped(self._gap.max_gap_s),
-            fallback_count=self._fallbacks, consecutive_overruns=self._consecutive_overruns,
-            dropped_message_count=self.session.decoder.dropped if self.session else 0,
-            detail=detail)
-        self._publish(status)
-        line = f"{self.mode.value}, epoch {self.route.epoch}, " \
-               f"{len(self.route.remaining)} waypoints left" + (f": {detail}" if detail else "")
+        self._publish(self.core.status_message(time.time_ns(), self._dropped()))
+        line = self.core.status_line()
         if line != self._last_sd_status:
             self._last_sd_status = line
             self.notifier.status(line)

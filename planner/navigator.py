@@ -42,6 +42,14 @@ VISIT_SLACK_M = 1e-3
 lets a planned sample sit a hair outside ε."""
 
 
+def visit_reached(position: ArrayLike, waypoint: ArrayLike, waypoint_tolerance: float) -> bool:
+    """``position`` is within ε (``waypoint_tolerance``, ∞-norm) plus :data:`VISIT_SLACK_M`
+    of ``waypoint``: the one visit test of the offline mission and the live agent."""
+    gap = np.max(np.abs(np.asarray(position, dtype=np.float64)
+                        - np.asarray(waypoint, dtype=np.float64)))
+    return bool(gap <= waypoint_tolerance + VISIT_SLACK_M)
+
+
 class WorldMap:
     """Known obstacles, the graph over the waypoints, and the waypoints' cost maps.
 
@@ -246,8 +254,8 @@ class Navigator:
         if not self._route:
             return None
         w1 = self._route[0]
-        gap = np.max(np.abs(np.asarray(position, dtype=np.float64) - self.world.position(w1)))
-        if gap <= self.settings.options.waypoint_tolerance + VISIT_SLACK_M:
+        if visit_reached(position, self.world.position(w1),
+                         self.settings.options.waypoint_tolerance):
             self._route.pop(0)
             return w1
         return None
