@@ -25,7 +25,7 @@ from __future__ import annotations
 
 import json
 import math
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -86,7 +86,7 @@ class _Missing:
 _MISSING: Any = _Missing()
 
 
-def _path(base: Path) -> Any:
+def _path(base: Path) -> Callable[[object, str], Path]:
     def convert(value: object, where: str) -> Path:
         text = as_str(value, where)
         if not text.strip():

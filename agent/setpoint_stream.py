@@ -59,7 +59,7 @@ class PlanTrack:
     @property
     def end_s(self) -> float:
         """Time of the plan's last point."""
-        return self.t0_s + (self.velocities.shape[0] - 1) * self.dt_s
+        return self.t0_s + float(self.velocities.shape[0] - 1) * self.dt_s
 
     def velocity_at(self, t_s: float) -> FloatArray:
         """The planned velocity at `t_s`: linear between points; the first before t0, the

@@ -10,7 +10,7 @@ from __future__ import annotations
 import asyncio
 import threading
 from collections.abc import Callable
-from typing import Any, Generic, TypeVar
+from typing import Any, Generic, TypeVar, cast
 
 T = TypeVar("T")
 
@@ -96,7 +96,7 @@ class Subscription(Generic[T]):
         if item is _CLOSED:
             self._queue.put_nowait(_CLOSED)  # wake any other waiter too
             raise SubscriptionClosed("subscription closed")
-        return item
+        return cast(T, item)  # anything but the end marker was put as a T
 
     def get_nowait(self) -> T:
         """The next item; asyncio.QueueEmpty if none, SubscriptionClosed if closed."""
@@ -104,7 +104,7 @@ class Subscription(Generic[T]):
         if item is _CLOSED:
             self._queue.put_nowait(_CLOSED)
             raise SubscriptionClosed("subscription closed")
-        return item
+        return cast(T, item)  # anything but the end marker was put as a T
 
     def qsize(self) -> int:
         return self._queue.qsize()

@@ -58,11 +58,13 @@ class KeyKind(Enum):
     @property
     def message_type(self) -> type[Message] | None:
         """The message a data key carries; None for a liveliness key."""
-        return self.value[0]
+        kind: type[Message] | None = self.value[0]
+        return kind
 
     @property
     def leaf(self) -> str:
-        return self.value[1]
+        leaf: str = self.value[1]
+        return leaf
 
 
 _UAV_TOPICS = {kind.leaf: kind for kind in KeyKind if kind.name.startswith("UAV_")}

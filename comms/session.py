@@ -150,8 +150,8 @@ class SwarmSession:
             handle.close()
         for publisher in publishers:
             with contextlib.suppress(zenoh.ZError):
-                publisher.undeclare()
-        self.zenoh.close()
+                publisher.undeclare()  # type: ignore[no-untyped-call]  # zenoh: untyped
+        self.zenoh.close()  # type: ignore[no-untyped-call]  # zenoh: untyped
 
     def __enter__(self) -> SwarmSession:
         return self

@@ -10,7 +10,7 @@ from __future__ import annotations
 import math
 import re
 from collections.abc import Callable, Mapping
-from typing import Any, TypeVar
+from typing import Any, TypeVar, cast
 
 T = TypeVar("T")
 
@@ -175,7 +175,7 @@ class Fields:
         if key not in self._data:
             if default is REQUIRED:
                 raise ScenarioError(self.at(key), "missing required field")
-            return default
+            return cast(T, default)  # an optional field's default stands for its value
         return convert(self._data[key], self.at(key))
 
     def sub(self, key: str, *, optional: bool = True) -> Fields:

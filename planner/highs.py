@@ -47,7 +47,7 @@ def solve_milp(
     `threads=1` and a fixed `random_seed` make the solve reproducible; the time
     limit is only a safety stop (a solve it cuts short is not reproducible).
     """
-    h = highspy.Highs()
+    h = highspy.Highs()  # type: ignore[no-untyped-call]  # highspy: untyped __init__
     h.setOptionValue("output_flag", False)
     h.setOptionValue("threads", 1)
     h.setOptionValue("random_seed", int(seed) % 2147483647)

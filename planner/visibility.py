@@ -440,7 +440,7 @@ def _thin(cand: FloatArray, kind: IntArray, occupied: BoolArray, spacing: float)
     Within a cube the node with the fewest occupied orthants (the sharpest convex
     corner) wins, then the lowest, then the first: deterministic.
     """
-    keep = kind == 2
+    keep: BoolArray = kind == 2
     pick = np.nonzero(~keep)[0]
     if pick.size == 0:
         return keep

@@ -421,7 +421,7 @@ def polytope_entity(
 
 
 def _is_2d(vertices: ArrayLike) -> bool:
-    return np.asarray(vertices).shape[-1] == 2
+    return bool(np.asarray(vertices).shape[-1] == 2)
 
 
 def waypoints_entity(

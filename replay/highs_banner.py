@@ -19,7 +19,7 @@ def quiet_highs_banner() -> None:
             os.dup2(null.fileno(), 1)
             import highspy
 
-            highspy.Highs()
+            highspy.Highs()  # type: ignore[no-untyped-call]  # highspy: untyped __init__
     finally:
         os.dup2(saved, 1)
         os.close(saved)

@@ -54,13 +54,16 @@ def draw_map(ax: Axes, scenario: Scenario, *, show_margin: bool = True) -> None:
             ax.add_patch(Polygon(_footprint(o.enlarged(scenario.safety_margin)), closed=True,
                                  fill=False, edgecolor="0.5", ls=":", lw=0.8))
         c = fp.mean(axis=0)
-        ax.annotate(o.id, c, ha="center", va="center", fontsize=7, color="w" if o.known else "k")
+        ax.annotate(o.id, (float(c[0]), float(c[1])), ha="center", va="center", fontsize=7,
+                    color="w" if o.known else "k")
     for w in scenario.waypoints:
         ax.plot(w.position[0], w.position[1], marker="*", ms=11, color="gold", mec="k", zorder=5)
-        ax.annotate(w.id, w.position[:2], xytext=(4, 4), textcoords="offset points", fontsize=8)
+        ax.annotate(w.id, (w.position[0], w.position[1]), xytext=(4, 4),
+                    textcoords="offset points", fontsize=8)
     for i, v in enumerate(scenario.vehicles):
         ax.plot(v.start[0], v.start[1], marker="^", ms=9, color=colour(i), mec="k", zorder=5)
-        ax.annotate(v.id, v.start[:2], xytext=(4, -10), textcoords="offset points", fontsize=8)
+        ax.annotate(v.id, (v.start[0], v.start[1]), xytext=(4, -10),
+                    textcoords="offset points", fontsize=8)
     ax.set_aspect("equal")
     ax.set_xlabel("x east [m]")
     ax.set_ylabel("y north [m]")

@@ -683,7 +683,7 @@ class Recorder:
         )
 
     def _flush_locked(self) -> None:
-        self._writer.flush()
+        self._writer.flush()  # type: ignore[no-untyped-call]  # mcap: untyped
         if self._fsync:
             os.fsync(self._file.fileno())
         self._pending_messages = 0
@@ -711,7 +711,7 @@ class Recorder:
                 return
             self._closed = True
             try:
-                self._writer.finish()
+                self._writer.finish()  # type: ignore[no-untyped-call]  # mcap: untyped
                 self._file.flush()
                 os.fsync(self._file.fileno())
             finally:

@@ -12,7 +12,7 @@ import pytest
 from agent.cli.cmd_swarm import Display, LogTail
 from agent.cli.swarm import SwarmError, SwarmOptions, free_udp_ports
 from agent.cli.swarm_monitor import SwarmMonitor, render_line, render_status
-from agent.cli.swarm_report import build_report, offline_mission_time, parse_vehicle_stats
+from agent.cli.swarm_report import build_report, offline_mission_time
 from comms.messages import (
     AgentMode,
     AgentStatus,
@@ -124,16 +124,6 @@ def test_report_of_an_incomplete_mission() -> None:
 def test_offline_mission_time_of_the_same_routes() -> None:
     t = offline_mission_time(SCENARIO, {"u1": ["w1"], "u2": [], "u3": []})
     assert t is not None and 40.0 / 5.0 < t < 40.0 / 5.0 + 6.0  # 40 m at 5 m/s, plus braking
-
-
-def test_vehicle_figures_are_parsed_from_the_sim_output() -> None:
-    text = ("u1: MAVSDK udpin://127.0.0.1:14540\n"
-            "u1: 443 setpoints, largest offboard gap 73 ms, 0 failsafes\n"
-            "noise\nu2: 12 setpoints, largest offboard gap 1500 ms, 2 failsafes\n")
-    figures = parse_vehicle_stats(text)
-    assert set(figures) == {"u1", "u2"}
-    assert figures["u1"].setpoints == 443 and figures["u1"].max_gap_s == pytest.approx(0.073)
-    assert figures["u2"].failsafes == 2
 
 
 def test_display_redraws_on_a_terminal_and_prints_lines_otherwise() -> None:

@@ -6,6 +6,7 @@ import argparse
 import json
 import time
 from pathlib import Path
+from typing import Any
 
 HELP = "assign the scenario's waypoints to its UAVs (visibility graph + MILP)"
 
@@ -52,7 +53,7 @@ def run(args: argparse.Namespace) -> int:
     return 0
 
 
-def format_table(report: dict) -> str:
+def format_table(report: dict[str, Any]) -> str:
     rows = [("UAV", "route", "visit times [s]", "flight time [s]")]
     for uav, r in report["routes"].items():
         rows.append((uav, " → ".join(r["waypoints"]) or "-",

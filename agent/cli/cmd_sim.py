@@ -4,14 +4,11 @@ from __future__ import annotations
 
 import argparse
 from pathlib import Path
-from typing import TYPE_CHECKING
 
 from replay.sim.fleet import DEFAULT_2D_ALTITUDE_M
 
-if TYPE_CHECKING:
-    pass
-
 HELP = "run simulated point-mass MAVLink vehicles, one per UAV of the scenario"
+
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path, help="scenario file (YAML or JSON)")
@@ -22,18 +19,19 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="physics runs this many times faster than real time (default 1)")
     p.add_argument("--altitude-2d", type=float, default=DEFAULT_2D_ALTITUDE_M,
                    help="take-off altitude for 2D missions [m] (default 10)")
+    p.add_argument("--stats", type=Path, default=None, metavar="FILE",
+                   help="at exit, also write each vehicle's figures to FILE as JSON "
+                        "(replay.sim.stats; skein swarm reads it)")
 
 
 def run(args: argparse.Namespace) -> int:
     from planner.scenario import load_scenario
     from replay.sim.fleet import run_vehicles, vehicle_specs
+    from replay.sim.stats import report_stats
 
     scenario = load_scenario(args.scenario)
     specs = vehicle_specs(scenario, args.base_port, args.altitude_2d)
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)
-    stats = run_vehicles(specs, args.time_scale)
-    for uav_id, s in stats.items():
-        print(f"{uav_id}: {s.setpoints_received} setpoints, largest offboard gap "
-              f"{s.max_offboard_gap_s * 1000:.0f} ms, {s.failsafe_count} failsafes")
+    report_stats(run_vehicles(specs, args.time_scale), path=args.stats)
     return 0

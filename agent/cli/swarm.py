@@ -9,7 +9,9 @@ Processes (each `sys.executable -m agent.cli ...`, each in a process group of it
 that a Ctrl-C reaches this process only, and it stops them in order):
 
 - `skein sim SCENARIO`: one point-mass MAVLink vehicle per UAV, on consecutive free UDP
-  ports; each agent's MAVSDK listens on its port (`udpin://127.0.0.1:PORT`).
+  ports; each agent's MAVSDK listens on its port (`udpin://127.0.0.1:PORT`). At exit
+  it writes what each vehicle saw to OUT/logs/sim-stats.json (`--stats`), which the
+  summary reads.
 - `skein agent --config OUT/config/<uav>.yaml` per UAV (config written here).
 - `skein leader SCENARIO` (its summary written to OUT/leader.json).
 
@@ -47,15 +49,17 @@ from agent.agent_config import MAX_TIME_SCALE
 from agent.cli.swarm_monitor import SwarmMonitor
 from agent.cli.swarm_report import (
     SwarmReport,
+    VehicleFigures,
     build_report,
     offline_mission_time,
-    parse_vehicle_stats,
     plot_tracks,
+    read_vehicle_figures,
 )
 from comms.config import free_local_port, loopback_settings
 from comms.keys import KeyKind
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
+from replay.sim.stats import StatsFileError
 
 DEFAULT_SWARM = "local"
 STOP_TIMEOUT_S = 8.0
@@ -246,6 +250,7 @@ class LocalSwarm:
         self.started_at: float | None = None
         self._reaper: asyncio.subprocess.Process | None = None
         self._zenoh_file = self.out / "config" / "zenoh-peer.json5"
+        self._sim_stats = self.out / "logs" / "sim-stats.json"
         self._handles: list[Any] = []
         self._registered: set[int] = set()
         self.base_port = 0
@@ -283,7 +288,7 @@ class LocalSwarm:
         self.started_at = time.monotonic()
         self.sim = await self._spawn("sim", [
             "sim", str(self.scenario_path), "--base-port", str(self.base_port),
-            "--time-scale", f"{self.options.time_scale:g}"])
+            "--time-scale", f"{self.options.time_scale:g}", "--stats", str(self._sim_stats)])
         for i, uav_id in enumerate(self.uav_ids):
             config = self._write_agent_config(uav_id, self.base_port + i)
             self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
@@ -470,8 +475,13 @@ class LocalSwarm:
                 offline_task.cancel()
                 await asyncio.gather(offline_task, return_exceptions=True)
             raise
-        vehicles = parse_vehicle_stats(self.sim.log_text()) if self.sim is not None else {}
         notes: list[str] = []
+        vehicles: dict[str, VehicleFigures] = {}
+        if self.sim is not None:
+            try:
+                vehicles = read_vehicle_figures(self._sim_stats)
+            except (OSError, StatsFileError) as exc:
+                notes.append(f"no vehicle figures: {exc} (log: {self.sim.log_path})")
         plot_path = None
         if plot and any(t.positions for t in self.monitor.uavs.values()):
             plot_path = self.out / "trajectories.png"

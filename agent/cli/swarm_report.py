@@ -11,7 +11,6 @@ from __future__ import annotations
 import contextlib
 import math
 import os
-import re
 import sys
 from collections.abc import Iterator, Mapping, Sequence
 from dataclasses import dataclass, field
@@ -22,11 +21,7 @@ import numpy as np
 
 from agent.cli.swarm_monitor import SwarmMonitor
 from planner.scenario import Scenario
-
-#: What `skein sim` prints per vehicle when it stops (replay.sim.fleet / agent.cli.cmd_sim).
-_VEHICLE_LINE = re.compile(
-    r"^(?P<uav>\S+): (?P<setpoints>\d+) setpoints, largest offboard gap (?P<gap>\d+) ms, "
-    r"(?P<failsafes>\d+) failsafes$")
+from replay.sim.stats import SimStats, read_stats
 
 
 @dataclass(frozen=True)
@@ -38,16 +33,15 @@ class VehicleFigures:
     max_gap_s: float
     failsafes: int
 
+    @classmethod
+    def of(cls, stats: SimStats) -> VehicleFigures:
+        return cls(stats.setpoints_received, stats.max_offboard_gap_s, stats.failsafe_count)
 
-def parse_vehicle_stats(text: str) -> dict[str, VehicleFigures]:
-    """The per-vehicle figures from `skein sim`'s output."""
-    figures = {}
-    for line in text.splitlines():
-        m = _VEHICLE_LINE.match(line.strip())
-        if m:
-            figures[m["uav"]] = VehicleFigures(int(m["setpoints"]), int(m["gap"]) / 1000.0,
-                                               int(m["failsafes"]))
-    return figures
+
+def read_vehicle_figures(path: Path) -> dict[str, VehicleFigures]:
+    """The per-vehicle figures from the stats file of `skein sim --stats` (raises OSError
+    or `replay.sim.stats.StatsFileError`)."""
+    return {uav: VehicleFigures.of(s) for uav, s in read_stats(path).items()}
 
 
 def offline_mission_time(scenario: Scenario, routes: Mapping[str, Sequence[str]]) -> float | None:
@@ -240,6 +234,6 @@ __all__ = [
     "VehicleFigures",
     "build_report",
     "offline_mission_time",
-    "parse_vehicle_stats",
     "plot_tracks",
+    "read_vehicle_figures",
 ]

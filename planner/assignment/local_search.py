@@ -335,7 +335,8 @@ class _Routes:
             first, inner, last, k = tail
             cuts = np.arange(first.size)
             body = d[u, first] + inner + d[last, end]
-            return np.where(cuts < k, body, d[u, end])
+            costs: np.ndarray = np.where(cuts < k, body, d[u, end])
+            return costs
 
         # Variant 1: A' = S_a + head_a(c) + tail_b(e) + E_a ; B' = S_b + head_b(e) + tail_a(c) + E_b
         new_a1 = pre_a[ca][:, None] + via_tail(a[ca][:, None], tail_b, end_a)

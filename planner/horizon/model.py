@@ -48,6 +48,7 @@ Objective (eq. 21 made consistent, in seconds of remaining mission):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 from numpy.typing import NDArray
@@ -370,7 +371,7 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
     slot_kind = np.concatenate([np.full(n, KIND_TRAJ), np.full(n_test, KIND_LOS)])
     slot_idx = np.concatenate([np.arange(n), np.arange(n_test)])
 
-    batches: list[dict[str, NDArray]] = []
+    batches: list[dict[str, NDArray[Any]]] = []
     if len(obs):
         skip = None
         if floored.any():  # a floored segment needs no terrain pairs
@@ -477,7 +478,8 @@ def _best_seen_from(cm: CostMapData, p: FloatArray, obs: ObstacleSet, items: Int
         head = order[:size]
         clear = pieces_clear(obs, items, p, cm.points[head], n_test)
         if clear.any():
-            return head[np.argmax(clear)][None]
+            best: IntArray = head[np.argmax(clear)][None]
+            return best
         if head.size == order.size:
             break
     return np.zeros(0, dtype=np.int64)
@@ -525,7 +527,7 @@ def obstacle_batch(
     obs: ObstacleSet, p0: FloatArray, lo0: FloatArray, hi0: FloatArray, lo1: FloatArray,
     hi1: FloatArray, slot_kind: IntArray, slot_idx: IntArray, prune: bool,
     los_obstacle: NDArray[np.bool_], skip: NDArray[np.bool_] | None = None,
-) -> dict[str, NDArray]:
+) -> dict[str, NDArray[Any]]:
     """(slot, obstacle) pairs whose slot box meets the obstacle's box, with their faces.
 
     Line-of-sight slots only pair with the obstacles of ``los_obstacle``; ``skip``
@@ -548,8 +550,8 @@ def obstacle_batch(
     )
 
 
-def first_segment_silhouettes(obs: ObstacleSet, p0: FloatArray, batch: dict[str, NDArray]
-                              ) -> dict[str, NDArray] | None:
+def first_segment_silhouettes(obs: ObstacleSet, p0: FloatArray, batch: dict[str, NDArray[Any]]
+                              ) -> dict[str, NDArray[Any]] | None:
     """Extra faces for segment 0: the planes through ``p0`` tangent to each obstacle.
 
     They share the pair of the obstacle's own faces on segment 0 (one Σβ >= 1 over
@@ -666,7 +668,7 @@ def _add_goal_bounds(
 
 
 def separation(
-    B: SparseBuilder, batches: list[dict[str, NDArray]], lo0: FloatArray, hi0: FloatArray,
+    B: SparseBuilder, batches: list[dict[str, NDArray[Any]]], lo0: FloatArray, hi0: FloatArray,
     lo1: FloatArray, hi1: FloatArray, P: IntArray, p0: FloatArray, X: IntArray,
     s_grid: FloatArray, n: int, delta: float, prune: bool, w_rec: float, d: int,
 ) -> tuple[SepTable, str]:

@@ -248,7 +248,8 @@ def _dominance(points: FloatArray, costs: FloatArray, idx: IntArray, visible: Bo
     strict = through < c[None, :] - tol
     tie = (np.abs(through - c[None, :]) <= tol) & (vi[:, None] < np.arange(idx.size)[None, :])
     dominated = np.any(strict | tie, axis=0)
-    return idx[~dominated]
+    kept: IntArray = idx[~dominated]
+    return kept
 
 
 def _box_corners(lo: FloatArray, hi: FloatArray) -> FloatArray:

@@ -73,7 +73,7 @@ def run_highs(
 
 
 def _new_highs(milp: Assembled, seed: int) -> highspy.Highs:
-    h = highspy.Highs()
+    h = highspy.Highs()  # type: ignore[no-untyped-call]  # highspy: untyped __init__
     h.setOptionValue("output_flag", False)
     h.setOptionValue("threads", 1)
     h.setOptionValue("random_seed", int(seed) % 2147483647)

@@ -9,6 +9,7 @@ the CSC matrix once at the end.
 from __future__ import annotations
 
 from dataclasses import dataclass
+from typing import Any
 
 import numpy as np
 import scipy.sparse as sp
@@ -20,10 +21,10 @@ IntArray = NDArray[np.int64]
 INF = float("inf")
 
 
-def full(shape: tuple[int, ...], value: ArrayLike, dtype: type = np.float64) -> NDArray:
+def full(shape: tuple[int, ...], value: ArrayLike, dtype: type = np.float64) -> NDArray[Any]:
     """A new array of ``shape`` filled by broadcasting ``value`` (much cheaper than
     ``np.broadcast_to(...).copy()`` for the small arrays built here)."""
-    out: NDArray = np.empty(shape, dtype=dtype)
+    out: NDArray[Any] = np.empty(shape, dtype=dtype)
     out[...] = value
     return out
 
@@ -103,7 +104,7 @@ class SparseBuilder:
         return ids
 
     def assemble(self) -> Assembled:
-        def cat(xs: list[NDArray], dtype: type) -> NDArray:
+        def cat(xs: list[NDArray[Any]], dtype: type) -> NDArray[Any]:
             return np.concatenate(xs).astype(dtype) if xs else np.zeros(0, dtype=dtype)
 
         rows = cat(self._r_rows, np.int64)

@@ -233,7 +233,8 @@ class PointMassAutopilot:
 
     @property
     def on_ground(self) -> bool:
-        return self.position[2] >= self.ground_down_m - _GROUND_TOL_M and self.velocity[2] >= -0.05
+        return bool(self.position[2] >= self.ground_down_m - _GROUND_TOL_M
+                    and self.velocity[2] >= -0.05)
 
     @property
     def altitude_above_ground_m(self) -> float:

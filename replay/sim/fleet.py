@@ -221,7 +221,8 @@ def run_vehicles(
     """
     stop_event = stop if stop is not None else threading.Event()
     runner = _build_all(specs, RealTimeClock(time_scale), origin)
-    previous: dict[int, object] = {}
+    previous: dict[signal.Signals,
+                   Callable[[int, types.FrameType | None], object] | int | None] = {}
 
     def _on_signal(signum: int, frame: types.FrameType | None) -> None:
         stop_event.set()
@@ -236,7 +237,7 @@ def run_vehicles(
         return {uav_id: v.stats for uav_id, v in runner.vehicles.items()}
     finally:
         for signum, handler in previous.items():
-            signal.signal(signum, handler)  # type: ignore[arg-type]
+            signal.signal(signum, handler)
         runner.close()
 
 
@@ -269,10 +270,9 @@ def main(argv: Sequence[str] | None = None) -> int:
     specs = numbered_specs(starts, args.v_max, args.a_max, args.base_port)
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}")
-    stats = run_vehicles(specs, args.time_scale)
-    for uav_id, s in stats.items():
-        print(f"{uav_id}: {s.setpoints_received} setpoints, largest offboard gap "
-              f"{s.max_offboard_gap_s * 1000:.0f} ms, {s.failsafe_count} failsafes")
+    from replay.sim.stats import report_stats
+
+    report_stats(run_vehicles(specs, args.time_scale))
     return 0
 
 
