@@ -12,8 +12,10 @@ vehicle: its last plan would put it metres ahead of where it stopped), or puts i
 more than `OFF_PLAN_M` from where its plan said it would be. A peer heard of neither
 way for `stale_s` is forgotten.
 
-Times are Unix seconds (the messages' `stamp_ns`), the one clock shared by the
-processes of a swarm; a plan's `dt_s` is in the same (wall) seconds.
+Plan and grid times are Unix seconds (the messages' `stamp_ns`), the one clock shared
+by the processes of a swarm; a plan's `dt_s` is in the same (wall) seconds. Receive
+times (`rx_s`, `now_s`) are this agent's own clock (the event loop's), which only ages
+what it heard.
 """
 
 from __future__ import annotations
