@@ -297,3 +297,21 @@ def test_status_and_counters(scenario: Scenario) -> None:
     assert core.setpoint_status == "hold"  # no plan yet
     core.stopped(in_air=True)
     assert core.mode is AgentMode.HOLDING and core.detail == "agent stopped"
+
+
+def test_a_failed_recording_write_stops_recording_not_the_flight(
+        scenario: Scenario, tmp_path: Path, caplog: pytest.LogCaptureFixture) -> None:
+    from agent.flight_recorder import GuardedRecorder, NullRecorder, open_recorder
+
+    assert isinstance(open_recorder(None, scenario, "uav1"), NullRecorder)
+    recorder = open_recorder(tmp_path / "rec" / "uav1.mcap", scenario, "uav1")
+    assert isinstance(recorder, GuardedRecorder) and recorder.enabled
+    recorder.state("uav1", 1, (0.0, 0.0), (0.0, 0.0))
+    inner = recorder._rec
+    assert inner is not None
+    inner.close()  # the file is gone from under the agent: the next write raises
+    recorder.setpoint("uav1", 2, (0.0, 0.0), "hold")
+    assert not recorder.enabled and "recording failed" in caplog.text
+    recorder.visit("uav1", "wp1", 1.0, 3)  # no more writes, no more errors
+    recorder.close()
+    assert (tmp_path / "rec" / "uav1.mcap").stat().st_size > 0
