@@ -36,13 +36,13 @@ from typing import Any
 import numpy as np
 import yaml
 
+from agent.agent_core import STALL_GRACE as OVERRUN_GRACE  # later than this × budget: overran
 from agent.cli.swarm import LocalSwarm, SwarmOptions
 from planner.scenario import scenario_from_dict
 from replay.reader import read_messages
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "examples" / "paper-2d.yaml"
-OVERRUN_GRACE = 1.25  # agent.uav_agent.STALL_GRACE: a step later than this × budget overran
 LANE_M = 25.0
 
 
