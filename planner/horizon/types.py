@@ -486,7 +486,8 @@ class StepOptions:
             altitude_reference=float(z_ref),
         )
         kw.update(overrides)
-        return replace(pl.step, **kw)
+        options: StepOptions = replace(pl.step, **kw)
+        return options
 
     def planning_tolerance(self, a_max: float) -> float:
         """ε less the margin: how close to w1 the plan itself must come [m]."""
