@@ -15,6 +15,9 @@ Beside them ``/skein/state``, ``/skein/setpoint``, ``/skein/assignment``,
 Foxglove channels (``/foxglove/scene``, ``/foxglove/horizon``, ``/foxglove/tf``)
 so that a recording opens as a 3D scene.
 
+The ``skein.environment`` metadata record holds the software and machine the
+recording was made on (:mod:`replay.environment`).
+
 Log times are nanoseconds: simulated mission time for ``skein plan``, the Unix
 wall clock for a live agent.
 """
@@ -36,7 +39,7 @@ from planner.horizon import ObstacleSet, StepInput, StepResult
 from planner.horizon.types import CostMapData
 from planner.mission import SolveEvent
 from planner.scenario import Scenario
-from replay import foxglove
+from replay import environment, foxglove
 from replay.recorder import Recorder
 
 FORMAT_VERSION = 1
@@ -177,7 +180,9 @@ class SolveRecorder:
             meta["scenario_file"] = scenario.source
         if uav_id is not None:
             meta["uav_id"] = uav_id
-        rec = Recorder(path, metadata={"skein.solves": meta}, overwrite=overwrite,
+        rec = Recorder(path, metadata={"skein.solves": meta,
+                                       environment.METADATA_NAME: environment.environment()},
+                       overwrite=overwrite,
                        background_flush=True, chunk_size=32 * 1024)
         if scenario is not None and scenario.source and Path(scenario.source).is_file():
             rec.attach_file(scenario.source, log_time_ns=0, name="scenario",

@@ -1,4 +1,8 @@
-"""``skein replay``: re-solve every recorded solve and compare with the recording.
+"""``skein replay``: re-solve every recorded solve and judge it against the recording.
+
+Each step is identical, equivalent or diverged (:mod:`replay.replayer`); the
+environment the recording was made in is compared with this one
+(:mod:`replay.environment`).
 
 With ``--sim``, re-fly the mission instead (:mod:`replay.resim`): every UAV flown
 again in lock-step on the point-mass simulator from its recorded initial
@@ -20,6 +24,9 @@ HELP = ("re-solve every solve of an MCAP recording from its recorded inputs and 
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("recording", type=Path, help="an MCAP file written by skein plan or an agent")
     p.add_argument("--quiet", action="store_true", help="no per-solve table, summary only")
+    p.add_argument("--exact", action="store_true",
+                   help="demand that every step be identical bit for bit (on the machine and "
+                        "software that recorded); by default equivalent steps pass too")
     p.add_argument("--jobs", type=int, default=os.cpu_count() or 1,
                    help="solves (with --sim: UAVs) in parallel processes (default: one per core)")
     sim = p.add_argument_group("re-flying the mission (--sim)")
@@ -42,8 +49,9 @@ def run(args: argparse.Namespace) -> int:
     if args.sim:
         return run_sim(args)
     from planner.fields import ScenarioError
-    from replay.reader import RecordingError
-    from replay.replayer import recorded_duration_s, replay_file, speed_up
+    from replay.environment import METADATA_NAME, differences, environment
+    from replay.reader import Recording, RecordingError
+    from replay.replayer import Outcome, recorded_duration_s, replay_file, speed_up
 
     if not args.recording.is_file():
         raise ScenarioError(str(args.recording), "file not found")
@@ -51,29 +59,47 @@ def run(args: argparse.Namespace) -> int:
 
     def progress(i: int, v) -> None:  # type: ignore[no-untyped-def]
         if not args.quiet:
-            mark = "ok " if v.ok else "DIVERGED"
-            print(f"{v.solve.name:<32} {v.solve.result['status']:<10} {mark} {v.kind}"
-                  f"{': ' + v.detail if v.detail and not v.ok else ''}")
+            fails = not v.ok or (args.exact and v.outcome is not Outcome.IDENTICAL)
+            mark = "DIVERGED" if fails else "ok"
+            shown = v.detail if v.outcome is not Outcome.IDENTICAL else ""
+            print(f"{v.solve.name:<32} {v.solve.result['status']:<10} {mark:<8} {v.kind}"
+                  f"{': ' + shown if shown else ''}")
         elif tty:
             print(f"\rreplayed {i + 1} solves", end="", file=sys.stderr, flush=True)
 
     t0 = time.perf_counter()
     try:
-        summary = replay_file(args.recording, jobs=args.jobs, progress=progress)
+        recorded_env = Recording(args.recording).metadata().get(METADATA_NAME)
+        summary = replay_file(args.recording, jobs=args.jobs, progress=progress,
+                              exact=args.exact)
     except RecordingError as exc:
         raise ScenarioError(str(args.recording), str(exc)) from None
     wall = time.perf_counter() - t0
     if tty and args.quiet:
         print(file=sys.stderr)
-    counts = ", ".join(f"{k} {n}" for k, n in sorted(summary.counts().items()))
-    print(f"{len(summary.verdicts)} solves: {counts}")
+    counts = ", ".join(f"{k} {n}" for k, n in summary.counts().items())
+    alt = len(summary.alternative_optima)
+    print(f"{len(summary.verdicts)} solves: {counts}"
+          f"{f' ({alt} equivalent as alternative optima)' if alt else ''}")
+    env_lines = differences(recorded_env, environment())
+    if recorded_env is None:
+        print("environment of the recording: not recorded")
+    elif env_lines:
+        print("environment differs from the recording's:")
+        for line in env_lines:
+            print(f"  {line}")
+    else:
+        print("environment: the same as the recording's")
     if not summary.complete_file:
         print("note: the recording has no footer (its writer was killed); "
               "every complete chunk was replayed")
     print(f"covers {recorded_duration_s(summary):.1f} s of flight, replayed "
           f"{speed_up(summary, wall):.1f}x faster than real time ({wall:.1f} s)")
     for v in summary.divergences:
-        print(f"DIVERGED at {v.solve.name}: {v.kind}: {v.detail}")
+        if v.outcome is Outcome.DIVERGED:
+            print(f"DIVERGED at {v.solve.name}: {v.detail}")
+        else:
+            print(f"NOT IDENTICAL at {v.solve.name} (--exact): {v.kind}: {v.detail}")
     return 0 if summary.ok else 1
 
 
