@@ -4,8 +4,9 @@ A real `skein agent` process flies an assignment against a simulated vehicle ove
 MAVSDK (real UDP) and zenoh (loopback) while recording to MCAP. After a few seconds
 of planning it is killed with SIGKILL. Every solve it published (its PlannedHorizon
 messages, received by the test over zenoh) more than `FLUSH_SLACK_S` before the kill
-must be in the footer-less file, and the file must replay: each solve identical,
-feasible-and-improved (live solves run under a wall-clock budget) or fallback-checked.
+must be in the footer-less file, and the file must replay: each solve identical or
+equivalent (live solves run under a wall-clock budget: an incumbent or a fallback after
+the clock is checked for what it promises).
 """
 
 from __future__ import annotations
@@ -63,7 +64,7 @@ FLUSH_SLACK_S = 1.0
 """A solve older than this at the kill must be in the file (the issue allows about 1 s).
 A solve's log time is the start of its step and it is written when the solve ends (up to
 the 0.32 s wall budget later); the recorder then flushes within 0.25 s."""
-PASSING_VERDICTS = {"identical", "feasible-and-improved", "fallback-checked"}
+PASSING_VERDICTS = {"identical", "equivalent"}
 
 
 @dataclass(frozen=True)
@@ -190,7 +191,7 @@ def test_the_killed_recording_replays(killed: KilledFlight) -> None:
     assert not summary.complete_file
     assert len(summary.verdicts) == len(list(recorded_solves(killed.recording))) >= 5
     assert summary.ok, [f"{v.solve.name}: {v.kind}: {v.detail}" for v in summary.divergences]
-    assert set(summary.counts()) <= PASSING_VERDICTS
+    assert {k for k, n in summary.counts().items() if n} <= PASSING_VERDICTS
     print(f"\nreplay of the killed recording: {summary.counts()} in {wall:.1f} s")
 
 

@@ -29,6 +29,13 @@ from replay.recorder import RECORDING_METADATA_NAME, Recorder
 from replay.solve_log import TOPIC_ASSIGNMENT, TOPIC_SOLVE, TOPIC_STATE
 from tests import agent_harness
 
+REFLY_TOLERANCE_M = 1e-6
+"""Largest position deviation [m] of an offline (double-integrator) re-flight from its
+recording: floating point differs in the last digits between CPUs and BLAS kernels
+(1e-13 m seen), a changed decision shows as metres."""
+REFLY_TOLERANCE_S = 1e-6
+"""Largest difference [s] of a waypoint arrival or mission time in such a re-flight."""
+
 REPO = Path(__file__).resolve().parents[1]
 
 SCENARIO_YAML = """\
@@ -99,15 +106,19 @@ def test_a_skein_plan_recording_is_reflown_exactly(planned: tuple[Path, dict[str
     (discovery,) = result["discoveries"]
     for u in report.uavs:
         flight_ = result["flights"][u.uav_id]
-        # Every recorded state compared, and reproduced bit for bit.
+        # Every recorded state compared, and reproduced within the re-flight tolerance.
         assert u.compared == len(flight_["steps"]) > 5
-        assert u.max_deviation_m == 0.0
-        assert u.flown.visits == flight_["visits_s"]
+        assert u.max_deviation_m <= REFLY_TOLERANCE_M
+        assert u.flown.visits.keys() == flight_["visits_s"].keys()
+        for w, t in flight_["visits_s"].items():
+            assert u.flown.visits[w] == pytest.approx(t, abs=REFLY_TOLERANCE_S)
         assert u.flown.steps == len(flight_["steps"])
-        assert np.array_equal(np.array(u.flown.position), np.array(flight_["position"]))
+        assert np.allclose(np.array(u.flown.position), np.array(flight_["position"]), rtol=0.0,
+                           atol=REFLY_TOLERANCE_M)
         # The hidden obstacle enters the re-flight when it entered the flight, not before.
         assert u.flown.obstacle_changes_s == [discovery["t_s"]] and discovery["t_s"] > 0
-    assert report.mission_s == (result["mission_time_s"], result["mission_time_s"])
+    assert report.mission_s == pytest.approx((result["mission_time_s"],) * 2,
+                                             abs=REFLY_TOLERANCE_S)
 
 
 def test_the_reflight_deconflicts_against_the_recorded_horizons(
@@ -184,7 +195,7 @@ def test_a_cut_recording_is_reflown_to_its_end(planned: tuple[Path, dict[str, An
         assert u.flown.ended == "end of the recording"
         assert 0 < u.compared < len(full["steps"])
         assert u.flown.end_s <= u.recorded_end_s + 1.0 + 1e-9
-        assert u.max_deviation_m == 0.0
+        assert u.max_deviation_m <= REFLY_TOLERANCE_M
     assert any("no footer" in line for line in resim.report_lines(report))
 
 
@@ -244,18 +255,23 @@ def test_the_autopilot_model_flies_an_offline_recording_within_metres(
 
 
 @pytest.mark.parametrize("name", GOLDEN_SCENARIOS)
-def test_the_golden_recordings_are_reflown_exactly(name: str) -> None:
+def test_the_golden_recordings_are_reflown_within_the_tolerance(name: str) -> None:
     t0 = time.perf_counter()
-    report = resim.refly_file(golden_path(name))
+    report = resim.refly_file(golden_path(name), tolerance_m=REFLY_TOLERANCE_M,
+                              time_tolerance_s=REFLY_TOLERANCE_S)
     wall = time.perf_counter() - t0
     assert report.ok, resim.report_lines(report)
     mission = resim.read_mission(golden_path(name))
     assert len(report.uavs) == len(mission.uavs)
-    assert all(u.max_deviation_m == 0.0 for u in report.uavs)
+    worst = max(u.max_deviation_m for u in report.uavs)
+    assert worst <= REFLY_TOLERANCE_M
     recorded = {w: t for u in mission.uavs.values() for w, t in u.visits.items()}
-    assert recorded and {w: t for u in report.uavs for w, t in u.flown.visits.items()} == recorded
+    flown = {w: t for u in report.uavs for w, t in u.flown.visits.items()}
+    assert recorded and flown.keys() == recorded.keys()
+    for w, t in recorded.items():
+        assert flown[w] == pytest.approx(t, abs=REFLY_TOLERANCE_S), w
     print(f"\ngolden {name} re-flown: {report.flown_s:.0f} s of flight in {wall:.1f} s "
-          f"({report.flown_s / wall:.1f}x real time)")
+          f"({report.flown_s / wall:.1f}x real time), largest deviation {worst:.2g} m")
 
 
 LIVE_SCENARIO_YAML = """\
