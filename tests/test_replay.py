@@ -123,6 +123,22 @@ def test_last_digit_differences_are_equivalent_and_a_worse_objective_is_not(
     assert v.outcome is Outcome.DIVERGED and "worth" in v.detail, v.detail
 
 
+def test_another_command_as_good_is_reported_as_an_alternative_optimum(
+        recording: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    solve = next(s for s in replayer.recorded_solves(recording) if s.step == 5)
+    real = replayer.plan_step
+
+    def other_optimum(inp, clock=None):  # type: ignore[no-untyped-def]
+        res = real(inp, clock)  # as if HiGHS had found another plan of the same objective
+        moved = dataclasses.replace(res.setpoint, velocity=res.setpoint.velocity + 0.3)
+        return dataclasses.replace(res, setpoint=moved)
+
+    monkeypatch.setattr(replayer, "plan_step", other_optimum)
+    v = replayer.check_solve(solve)
+    assert v.outcome is Outcome.EQUIVALENT and v.alternative_optimum
+    assert v.detail.startswith("alternative optimum: command differs by 0.3"), v.detail
+
+
 def test_a_changed_planner_is_caught_and_the_step_named(recording: Path,
                                                         monkeypatch: pytest.MonkeyPatch) -> None:
     real = replayer.plan_step
