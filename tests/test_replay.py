@@ -192,14 +192,18 @@ def test_the_recording_holds_its_environment(recording: Path) -> None:
 @pytest.mark.integration
 def test_cli_replay_prints_where_the_environment_differs(recording: Path,
                                                          tmp_path: Path) -> None:
-    env = {**os.environ, "OPENBLAS_CORETYPE": "Sandybridge"}
+    # Another OpenBLAS kernel than the one this process (which recorded) runs.
+    ours = os.environ.get("OPENBLAS_CORETYPE")
+    kernel = "Haswell" if ours == "Sandybridge" else "Sandybridge"
+    env = {**os.environ, "OPENBLAS_CORETYPE": kernel}
     proc = subprocess.run([sys.executable, "-m", "agent.cli", "replay", str(recording),
                            "--quiet", "--jobs", "2"], capture_output=True, text=True,
                           timeout=300, env=env)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     assert "environment differs from the recording's:" in proc.stdout
-    assert "env.OPENBLAS_CORETYPE: unset recorded, Sandybridge here" in proc.stdout
-    assert any(line.strip().startswith("blas: ") and "Sandybridge" in line
+    recorded = "unset" if ours is None else ours
+    assert f"env.OPENBLAS_CORETYPE: {recorded} recorded, {kernel} here" in proc.stdout
+    assert any(line.strip().startswith("blas: ") and kernel in line
                for line in proc.stdout.splitlines()), proc.stdout
     # A recording made before environments were recorded still replays, and says so.
     old = tmp_path / "old.mcap"
