@@ -14,6 +14,7 @@ AVX-512 paths disabled, and a changed model coefficient must be caught.
 from __future__ import annotations
 
 import dataclasses
+import itertools
 import json
 import os
 import subprocess
@@ -25,7 +26,7 @@ import pytest
 
 from planner.horizon import StepInput
 from replay.golden import GOLDEN_SCENARIOS, golden_path
-from replay.replayer import Outcome, recorded_solves, replay_file
+from replay.replayer import Outcome, check_solve, recorded_solves, replay_file
 
 ROOT = Path(__file__).resolve().parent.parent
 
@@ -111,15 +112,15 @@ def fewer_speed_sides(inp: StepInput) -> StepInput:
     return dataclasses.replace(inp, options=dataclasses.replace(inp.options, speed_sides=12))
 
 
-@pytest.mark.slow
 def test_a_changed_model_coefficient_diverges_on_the_golden() -> None:
     path = golden_path("paper-2d")
-    assert next(recorded_solves(path)).inp.options.speed_sides != 12
-    summary = replay_file(path, jobs=2, alter=fewer_speed_sides)
-    assert not summary.ok
-    first = summary.divergences[0]
-    assert first.outcome is Outcome.DIVERGED
-    assert " step " in first.solve.name and first.detail
+    solves = list(itertools.islice(recorded_solves(path), 8))  # every UAV's first steps
+    assert solves[0].inp.options.speed_sides != 12
+    verdicts = [check_solve(s, alter=fewer_speed_sides) for s in solves]
+    diverged = [v for v in verdicts if v.outcome is Outcome.DIVERGED]
+    assert diverged, [v.detail for v in verdicts]
+    first = diverged[0].solve
+    assert diverged[0].solve.name == f"{first.uav_id} step {first.step} (t = {first.t_s:g} s)"
     # Mostly the recorded plan breaks the smaller speed polygon's rows.
-    assert any("not a solution of the re-built model" in v.detail
-               for v in summary.divergences), [v.detail for v in summary.divergences[:3]]
+    assert any("not a solution of the re-built model" in v.detail for v in diverged), \
+        [v.detail for v in diverged[:3]]
