@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import reprlib
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar
 
@@ -53,10 +54,28 @@ def join(path: str, key: str | int) -> str:
     return f"{path}.{key}" if path else key
 
 
+# A bad value is rendered by a bounded repr: a huge nested value (a YAML alias bomb, a
+# 10,000-entry list) costs no more to describe than a small one.
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 2
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 4
+_REPR.maxstring = _REPR.maxother = 40
+_REPR.maxlong = 24
+
+NUMBER_LIMIT = 1e9
+"""Largest magnitude of any number in a scenario or configuration (checked before an
+integer is converted to a float, so a 400-digit integer is an error, not an overflow)."""
+
+
 def describe(value: object) -> str:
-    """A short rendering of a bad value for an error message."""
-    text = repr(value)
+    """A short rendering of a bad value for an error message (bounded work and length)."""
+    text = _REPR.repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _in_range(value: int | float, path: str) -> None:
+    if not -NUMBER_LIMIT <= value <= NUMBER_LIMIT:
+        raise ScenarioError(path, f"must be within ±{NUMBER_LIMIT:g}, got {describe(value)}")
 
 
 def type_name(value: object) -> str:
@@ -79,17 +98,19 @@ def as_float(value: object, path: str) -> float:
     """A finite real number (ints accepted, booleans not)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ScenarioError(path, f"must be a number, got {type_name(value)}")
-    x = float(value)
-    if not math.isfinite(x):
+    if isinstance(value, float) and not math.isfinite(value):
         raise ScenarioError(path, f"must be finite, got {describe(value)}")
-    return x
+    _in_range(value, path)
+    return float(value)
 
 
 def as_int(value: object, path: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        if isinstance(value, float) and value.is_integer() and math.isfinite(value):
+        if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+            _in_range(value, path)
             return int(value)
         raise ScenarioError(path, f"must be an integer, got {describe(value)}")
+    _in_range(value, path)
     return value
 
 

@@ -11,16 +11,17 @@ y north, z up).
 
 from __future__ import annotations
 
-import json
 import math
+import os
+import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
 import numpy as np
-import yaml
 
+from planner import limits
 from planner import terrain as terrain_mod
 from planner.fields import (
     Fields,
@@ -38,6 +39,7 @@ from planner.fields import (
     positive,
 )
 from planner.geometry import GeometryError, Polytope, box, polytope
+from planner.scenario_text import parse_json, parse_yaml
 
 __all__ = [
     "AssignmentSettings",
@@ -193,31 +195,30 @@ class Scenario:
 
 
 def load_scenario(path: str | Path) -> Scenario:
-    """Read a YAML or JSON scenario file and validate it (raises :class:`ScenarioError`)."""
+    """Read a YAML or JSON scenario file and validate it (raises :class:`ScenarioError`).
+
+    The file is read within the caps of :mod:`planner.limits` (size, nesting, values,
+    aliases refused: see :mod:`planner.scenario_text`).
+    """
     p = Path(path)
     try:
-        text = p.read_text(encoding="utf-8")
+        with p.open("rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise ScenarioError(str(p), "not a regular file")
+            raw = f.read(limits.MAX_FILE_BYTES + 1)
     except FileNotFoundError:
         raise ScenarioError(str(p), "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise ScenarioError(str(p), f"cannot read: {exc}") from None
-    data = _parse(text, p)
-    return scenario_from_dict(data, base_dir=p.parent, name=p.stem, source=str(p))
-
-
-def _parse(text: str, p: Path) -> Any:
-    if p.suffix.lower() == ".json":
-        try:
-            return json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise ScenarioError(str(p), f"not valid JSON (line {exc.lineno}: {exc.msg})") from None
+    except OSError as exc:
+        raise ScenarioError(str(p), f"cannot read: {exc.strerror}") from None
+    if len(raw) > limits.MAX_FILE_BYTES:
+        raise ScenarioError(str(p), f"larger than {limits.MAX_FILE_BYTES} bytes")
     try:
-        return yaml.safe_load(text)
-    except yaml.YAMLError as exc:
-        mark = getattr(exc, "problem_mark", None)
-        where = f"line {mark.line + 1}: " if mark is not None else ""
-        problem = getattr(exc, "problem", None) or "syntax error"
-        raise ScenarioError(str(p), f"not valid YAML ({where}{problem})") from None
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(str(p), f"cannot read: not UTF-8 (byte {exc.start})") from None
+    parse = parse_json if p.suffix.lower() == ".json" else parse_yaml
+    data = parse(text, str(p))
+    return scenario_from_dict(data, base_dir=p.parent, name=p.stem, source=str(p))
 
 
 def scenario_from_dict(
@@ -236,6 +237,7 @@ def scenario_from_dict(
         positive(sensor_range, "sensor_range")
 
     planning = _planning(top.sub("planning"), dim)
+    _check_planning_limits(planning)
     assignment = _assignment(top.sub("assignment"))
     weights = _weights(top.sub("weights"))
     vehicles = _vehicles(top.raw("vehicles"), dim)
@@ -347,7 +349,9 @@ def _non_empty_list(value: object, path: str) -> list[Any]:
 def _vehicles(value: object, dim: int) -> tuple[Vehicle, ...]:
     seen: dict[str, str] = {}
     out = []
-    for i, item in enumerate(_non_empty_list(value, "vehicles")):
+    items = _non_empty_list(value, "vehicles")
+    limits.check_count(items, limits.MAX_VEHICLES, "vehicles")
+    for i, item in enumerate(items):
         f = Fields(item, join("vehicles", i))
         ident = _check_id(f.raw("id"), f.at("id"), seen)
         start = f.get("start", lambda v, p: as_vector(v, p, dim))
@@ -368,7 +372,9 @@ def _vehicles(value: object, dim: int) -> tuple[Vehicle, ...]:
 def _waypoints(value: object, dim: int) -> tuple[Waypoint, ...]:
     seen: dict[str, str] = {}
     out = []
-    for i, item in enumerate(_non_empty_list(value, "waypoints")):
+    items = _non_empty_list(value, "waypoints")
+    limits.check_count(items, limits.MAX_WAYPOINTS, "waypoints")
+    for i, item in enumerate(items):
         f = Fields(item, join("waypoints", i))
         ident = _check_id(f.raw("id"), f.at("id"), seen)
         pos = f.get("position", lambda v, p: as_vector(v, p, dim))
@@ -380,7 +386,9 @@ def _waypoints(value: object, dim: int) -> tuple[Waypoint, ...]:
 def _obstacles(value: object, dim: int) -> tuple[Polytope, ...]:
     seen: dict[str, str] = {}
     out = []
-    for i, item in enumerate(as_list(value, "obstacles")):
+    items = as_list(value, "obstacles")
+    limits.check_count(items, limits.MAX_OBSTACLES, "obstacles")
+    for i, item in enumerate(items):
         f = Fields(item, join("obstacles", i))
         ident = _check_id(f.raw("id", f"obstacle-{i + 1}"), f.at("id"), seen)
         known = f.get("known", as_bool, True)
@@ -404,6 +412,7 @@ def _obstacles(value: object, dim: int) -> tuple[Polytope, ...]:
             rows = as_list(f.raw("A"), f.at("A"))
             if not rows:
                 raise ScenarioError(f.at("A"), "must not be empty")
+            limits.check_count(rows, limits.MAX_POLYTOPE_ROWS, f.at("A"))
             A = [as_vector(r, join(f.at("A"), k), dim) for k, r in enumerate(rows)]
             b = as_vector(f.raw("b"), f.at("b"), len(A))
             try:
@@ -424,17 +433,24 @@ def _terrain(f: Fields, base_dir: Path | None) -> terrain_mod.TerrainModel:
     step = positive(f.get("height_step", as_float, 1.0), f.at("height_step"))
     if has_file:
         rel = f.get("file", as_str)
-        path = (base_dir / rel) if base_dir is not None else Path(rel)
+        path = _dem_path(rel, base_dir, f.at("file"))
         try:
-            dem = terrain_mod.read_esri_ascii(path)
+            dem = terrain_mod.read_esri_ascii(path, max_cells=limits.MAX_TERRAIN_CELLS,
+                                              max_bytes=limits.MAX_DEM_BYTES)
         except terrain_mod.TerrainError as exc:
-            raise ScenarioError(f.at("file"), str(exc)) from None
+            # Never a byte of the file in the message: it may not be the user's to read.
+            problem = exc.without_quote.replace(os.fspath(path), rel)
+            raise ScenarioError(f.at("file"), problem) from None
         # The file's header gives cell size and corner; an origin here moves the grid.
         if f.has("origin"):
             dem = terrain_mod.dem_from_array(dem.heights, dem.cellsize,
                                              f.get("origin", _pair))
     else:
         rows = _non_empty_list(f.raw("heights"), f.at("heights"))
+        cells = sum(len(r) if isinstance(r, list) else 1 for r in rows)
+        if cells > limits.MAX_TERRAIN_CELLS:
+            raise ScenarioError(f.at("heights"), f"at most {limits.MAX_TERRAIN_CELLS} cells "
+                                                 f"allowed, got {cells}")
         grid_rows = [as_vector(r, join(f.at("heights"), k)) for k, r in enumerate(rows)]
         widths = {len(r) for r in grid_rows}
         if len(widths) != 1 or 0 in widths:
@@ -447,9 +463,35 @@ def _terrain(f: Fields, base_dir: Path | None) -> terrain_mod.TerrainModel:
                                      id_prefix="terrain")
 
 
+def _dem_path(rel: str, base_dir: Path | None, field_path: str) -> Path:
+    """The DEM file: an absolute path as given, a relative one inside the scenario's folder."""
+    path = Path(rel)
+    if path.is_absolute() or base_dir is None:
+        return path
+    folder = base_dir.resolve()
+    try:
+        inside = (folder / path).resolve()
+    except (OSError, RuntimeError):
+        raise ScenarioError(field_path, "cannot resolve the path") from None
+    if not inside.is_relative_to(folder):
+        raise ScenarioError(field_path, "a relative path must stay inside the scenario's "
+                                        "folder (give an absolute path to read another)")
+    return inside
+
+
 def _pair(value: object, path: str) -> tuple[float, float]:
     x, y = as_vector(value, path, 2)
     return (x, y)
+
+
+def _check_planning_limits(p: PlanningSettings) -> None:
+    """The caps of :mod:`planner.limits` on the planning settings."""
+    limits.check_at_least(p.dt, limits.MIN_DT, "planning.dt")
+    limits.check_at_most(p.dt, limits.MAX_DT, "planning.dt")
+    limits.check_at_most(p.horizon, limits.MAX_HORIZON, "planning.horizon")
+    limits.check_at_most(p.max_steps, limits.MAX_MISSION_STEPS, "planning.max_steps")
+    for name in ("speed_sides", "accel_sides", "line_of_sight_tests"):
+        limits.check_at_most(getattr(p, name), limits.MAX_POLYGON_SIDES, f"planning.{name}")
 
 
 def _check_free_points(s: Scenario) -> None:

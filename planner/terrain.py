@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 import os
+import stat
 from dataclasses import dataclass, replace
 from typing import Literal
 
@@ -35,7 +36,19 @@ BASE_DEPTH = 1.0
 
 
 class TerrainError(ValueError):
-    """A DEM that cannot be read or used (one line naming what is wrong)."""
+    """A DEM that cannot be read or used (one line naming what is wrong).
+
+    Where the message quotes the file's text, the quote is kept apart:
+    :attr:`without_quote` is the message with no byte of the file in it (what a
+    scenario error may show when the file is not the user's own to read).
+    """
+
+    def __init__(self, message: str, *, quoted: str | None = None) -> None:
+        self.without_quote = message
+        if quoted is not None:
+            text = repr(quoted)
+            message = f"{message} {text if len(text) <= 60 else text[:57] + '...'}"
+        super().__init__(message)
 
 
 @dataclass(frozen=True, eq=False)
@@ -115,30 +128,40 @@ _HEADER_KEYS = ("ncols", "nrows", "xllcorner", "xllcenter", "yllcorner", "yllcen
                 "cellsize", "nodata_value")
 
 
-def read_esri_ascii(path: str | os.PathLike[str], *, nodata_fill: float | None = None) -> Dem:
+def read_esri_ascii(path: str | os.PathLike[str], *, nodata_fill: float | None = None,
+                    max_cells: int | None = None, max_bytes: int | None = None) -> Dem:
     """Read an ESRI ASCII grid (``.asc``).
 
     Header: ``ncols``, ``nrows``, ``xllcorner``/``xllcenter``, ``yllcorner``/
     ``yllcenter``, ``cellsize``, optional ``NODATA_value`` (keys in any case);
     then ``nrows`` lines of ``ncols`` values, the northernmost row first.
     Cells equal to ``NODATA_value`` are an error unless ``nodata_fill`` gives
-    the height to use for them.
+    the height to use for them. ``max_cells`` caps ``ncols × nrows`` (checked from the
+    header, before any row is read); ``max_bytes`` caps the file's size, and the file
+    must then be a regular file (not a device or a pipe).
     """
     name = os.fspath(path)
     try:
         with open(name, encoding="ascii") as f:
-            text = f.read()
+            if max_bytes is not None:
+                if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                    raise TerrainError(f"{name}: not a regular file")
+                text = f.read(max_bytes + 1)
+                if len(text) > max_bytes:
+                    raise TerrainError(f"{name}: DEM file larger than {max_bytes} bytes")
+            else:
+                text = f.read()
     except FileNotFoundError:
         raise TerrainError(f"{name}: DEM file not found") from None
     except UnicodeDecodeError:
         raise TerrainError(f"{name}: not an ESRI ASCII grid (non-ASCII bytes)") from None
     except OSError as exc:
         raise TerrainError(f"{name}: cannot read DEM file ({exc.strerror})") from None
-    return parse_esri_ascii(text, source=name, nodata_fill=nodata_fill)
+    return parse_esri_ascii(text, source=name, nodata_fill=nodata_fill, max_cells=max_cells)
 
 
-def parse_esri_ascii(text: str, *, source: str = "<grid>",
-                     nodata_fill: float | None = None) -> Dem:
+def parse_esri_ascii(text: str, *, source: str = "<grid>", nodata_fill: float | None = None,
+                     max_cells: int | None = None) -> Dem:
     """Parse the text of an ESRI ASCII grid; see :func:`read_esri_ascii`."""
     lines = text.splitlines()
     header: dict[str, str] = {}
@@ -152,11 +175,12 @@ def parse_esri_ascii(text: str, *, source: str = "<grid>",
         if key[0].isdigit() or key[0] in "+-.":
             break
         if key not in _HEADER_KEYS:
-            raise TerrainError(f"{source}:{lineno}: unknown header key {parts[0]!r}")
+            raise TerrainError(f"{source}:{lineno}: unknown header key", quoted=parts[0])
         if len(parts) != 2:
-            raise TerrainError(f"{source}:{lineno}: header line must be 'key value', got {raw!r}")
+            raise TerrainError(f"{source}:{lineno}: header line must be 'key value', got",
+                               quoted=raw)
         if key in header:
-            raise TerrainError(f"{source}:{lineno}: duplicate header key {parts[0]!r}")
+            raise TerrainError(f"{source}:{lineno}: duplicate header key", quoted=parts[0])
         header[key] = parts[1]
         n_header = lineno
 
@@ -164,9 +188,11 @@ def parse_esri_ascii(text: str, *, source: str = "<grid>",
         try:
             v = float(header[key])
         except ValueError:
-            raise TerrainError(f"{source}: header {key}: not a number: {header[key]!r}") from None
+            raise TerrainError(f"{source}: header {key}: not a number:",
+                               quoted=header[key]) from None
         if not math.isfinite(v):
-            raise TerrainError(f"{source}: header {key}: must be finite, got {header[key]!r}")
+            raise TerrainError(f"{source}: header {key}: must be finite, got",
+                               quoted=header[key])
         return v
 
     def count(key: str) -> int:
@@ -175,16 +201,19 @@ def parse_esri_ascii(text: str, *, source: str = "<grid>",
         v = number(key)
         if v != int(v) or v < 1:
             raise TerrainError(f"{source}: header {key}: must be a positive integer, "
-                               f"got {header[key]!r}")
+                               "got", quoted=header[key])
         return int(v)
 
     ncols = count("ncols")
     nrows = count("nrows")
+    if max_cells is not None and ncols * nrows > max_cells:
+        raise TerrainError(f"{source}: {ncols} × {nrows} cells, at most {max_cells} allowed")
     if "cellsize" not in header:
         raise TerrainError(f"{source}: header is missing cellsize")
     cellsize = number("cellsize")
     if cellsize <= 0.0:
-        raise TerrainError(f"{source}: header cellsize: must be > 0, got {header['cellsize']!r}")
+        raise TerrainError(f"{source}: header cellsize: must be > 0, got",
+                           quoted=header["cellsize"])
     corner = []
     for axis in ("x", "y"):
         has_corner = f"{axis}llcorner" in header
@@ -211,7 +240,7 @@ def parse_esri_ascii(text: str, *, source: str = "<grid>",
             rows.append([float(p) for p in parts])
         except ValueError:
             word = next(p for p in parts if not _is_float(p))
-            raise TerrainError(f"{source}:{lineno}: not a number: {word!r}") from None
+            raise TerrainError(f"{source}:{lineno}: not a number:", quoted=word) from None
     if len(rows) != nrows:
         raise TerrainError(f"{source}: expected nrows = {nrows} data rows, got {len(rows)}")
     grid = np.array(rows, dtype=np.float64)[::-1]  # file is north-first
