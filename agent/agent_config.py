@@ -23,14 +23,11 @@ code 2 on the command line). Relative paths are relative to the config file.
 
 from __future__ import annotations
 
-import json
 import math
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
-
-import yaml
 
 from planner.fields import (
     Fields,
@@ -43,6 +40,7 @@ from planner.fields import (
     positive,
     type_name,
 )
+from planner.scenario_text import read_document
 
 MIN_SETPOINT_RATE_HZ = 10.0
 MIN_STATE_RATE_HZ = 5.0
@@ -204,26 +202,7 @@ def load_agent_config(
 ) -> AgentConfig:
     """Read and validate an agent config file (YAML, or JSON by its `.json` suffix)."""
     p = Path(path)
-    try:
-        text = p.read_text(encoding="utf-8")
-    except FileNotFoundError:
-        raise AgentConfigError(str(p), "file not found") from None
-    except (OSError, UnicodeDecodeError) as exc:
-        raise AgentConfigError(str(p), f"cannot read: {exc}") from None
-    if p.suffix.lower() == ".json":
-        try:
-            data = json.loads(text)
-        except json.JSONDecodeError as exc:
-            raise AgentConfigError(str(p), f"not valid JSON (line {exc.lineno}: {exc.msg})"
-                                   ) from None
-    else:
-        try:
-            data = yaml.safe_load(text)
-        except yaml.YAMLError as exc:
-            mark = getattr(exc, "problem_mark", None)
-            at = f"line {mark.line + 1}: " if mark is not None else ""
-            problem = getattr(exc, "problem", None) or "syntax error"
-            raise AgentConfigError(str(p), f"not valid YAML ({at}{problem})") from None
+    data = read_document(p, AgentConfigError)
     if data is None:
         raise AgentConfigError(str(p), "is empty")
     return config_from_dict(data, base_dir=p.resolve().parent, uav_id=uav_id,

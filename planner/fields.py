@@ -37,7 +37,8 @@ class ScenarioError(ValueError):
     def __init__(self, path: str, problem: str) -> None:
         self.path = path
         self.problem = problem
-        super().__init__(f"{path}: {problem}" if path else problem)
+        text = f"{path}: {problem}" if path else problem
+        super().__init__(text if text.isprintable() else _printable(text))
 
 
 class _Required:
@@ -48,9 +49,20 @@ class _Required:
 REQUIRED: Any = _Required()
 
 
+def _printable(text: str) -> str:
+    """``text`` with every unprintable character (a newline, a control) escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_<][A-Za-z0-9_.<-]{0,63}(?![\s\S])")
+
+
 def join(path: str, key: str | int) -> str:
+    """The path of ``key`` under ``path``; an odd key (spaces, newlines, long) is quoted."""
     if isinstance(key, int):
         return f"{path}[{key}]"
+    if _PLAIN_KEY.match(key) is None:
+        return f"{path}[{describe(key)}]"
     return f"{path}.{key}" if path else key
 
 

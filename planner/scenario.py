@@ -13,7 +13,6 @@ from __future__ import annotations
 
 import math
 import os
-import stat
 from collections.abc import Mapping
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -39,7 +38,7 @@ from planner.fields import (
     positive,
 )
 from planner.geometry import GeometryError, Polytope, box, polytope
-from planner.scenario_text import parse_json, parse_yaml
+from planner.scenario_text import read_document
 
 __all__ = [
     "AssignmentSettings",
@@ -201,23 +200,7 @@ def load_scenario(path: str | Path) -> Scenario:
     aliases refused: see :mod:`planner.scenario_text`).
     """
     p = Path(path)
-    try:
-        with p.open("rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise ScenarioError(str(p), "not a regular file")
-            raw = f.read(limits.MAX_FILE_BYTES + 1)
-    except FileNotFoundError:
-        raise ScenarioError(str(p), "file not found") from None
-    except OSError as exc:
-        raise ScenarioError(str(p), f"cannot read: {exc.strerror}") from None
-    if len(raw) > limits.MAX_FILE_BYTES:
-        raise ScenarioError(str(p), f"larger than {limits.MAX_FILE_BYTES} bytes")
-    try:
-        text = raw.decode("utf-8")
-    except UnicodeDecodeError as exc:
-        raise ScenarioError(str(p), f"cannot read: not UTF-8 (byte {exc.start})") from None
-    parse = parse_json if p.suffix.lower() == ".json" else parse_yaml
-    data = parse(text, str(p))
+    data = read_document(p)
     return scenario_from_dict(data, base_dir=p.parent, name=p.stem, source=str(p))
 
 

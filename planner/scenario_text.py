@@ -17,8 +17,11 @@ field (or the file and line when no field is known yet).
 from __future__ import annotations
 
 import json
+import os
 import re
+import stat
 from collections.abc import Iterator
+from pathlib import Path
 from typing import Any
 
 import yaml
@@ -26,6 +29,7 @@ import yaml
 from planner.fields import ScenarioError, join
 from planner.limits import (
     MAX_DEPTH,
+    MAX_FILE_BYTES,
     MAX_NUMBER_CHARS,
     MAX_OBSTACLES,
     MAX_SCALAR_CHARS,
@@ -34,7 +38,7 @@ from planner.limits import (
     MAX_WAYPOINTS,
 )
 
-__all__ = ["parse_json", "parse_yaml"]
+__all__ = ["parse_json", "parse_yaml", "read_document"]
 
 _BaseLoader: Any = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
@@ -211,3 +215,38 @@ def _check_tree(data: Any) -> None:
             raise ScenarioError(path, f"the file holds more than {MAX_SCALARS} values")
         if isinstance(value, str) and len(value) > MAX_SCALAR_CHARS:
             raise ScenarioError(path, f"a value longer than {MAX_SCALAR_CHARS} characters")
+
+
+def read_document(path: str | Path, error: type[ScenarioError] = ScenarioError) -> Any:
+    """A YAML (or, by its ``.json`` suffix, JSON) file as plain data, within the limits.
+
+    The file must be a regular file of at most :data:`~planner.limits.MAX_FILE_BYTES`;
+    every problem is an ``error`` (a :class:`ScenarioError` or a subclass) of one line.
+    """
+    p = Path(path)
+    try:
+        return _read_document(p)
+    except ScenarioError as exc:
+        if type(exc) is error:
+            raise
+        raise error(exc.path, exc.problem) from None
+
+
+def _read_document(p: Path) -> Any:
+    try:
+        with p.open("rb") as f:
+            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
+                raise ScenarioError(str(p), "not a regular file")
+            raw = f.read(MAX_FILE_BYTES + 1)
+    except FileNotFoundError:
+        raise ScenarioError(str(p), "file not found") from None
+    except OSError as exc:
+        raise ScenarioError(str(p), f"cannot read: {exc.strerror}") from None
+    if len(raw) > MAX_FILE_BYTES:
+        raise ScenarioError(str(p), f"larger than {MAX_FILE_BYTES} bytes")
+    try:
+        text = raw.decode("utf-8")
+    except UnicodeDecodeError as exc:
+        raise ScenarioError(str(p), f"cannot read: not UTF-8 (byte {exc.start})") from None
+    parse = parse_json if p.suffix.lower() == ".json" else parse_yaml
+    return parse(text, str(p))

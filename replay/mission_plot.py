@@ -21,6 +21,7 @@ import numpy as np
 
 from planner.fields import ScenarioError
 from planner.scenario import Scenario, load_scenario, scenario_from_dict
+from planner.scenario_text import parse_yaml
 from replay.plots import colour, draw_map
 
 STATUSES = ("optimal", "incumbent", "corridor", "brake")
@@ -86,10 +87,9 @@ def _recorded_scenario(rec: Any, meta: Mapping[str, str]) -> Scenario:
         return load_scenario(file)
     for a in rec.attachments():
         if a.name == "scenario":
-            import yaml
-
             base = Path(file).parent if file else None
-            return scenario_from_dict(yaml.safe_load(a.data.decode()), base_dir=base,
+            return scenario_from_dict(parse_yaml(a.data.decode(errors="replace"), "scenario"),
+                                      base_dir=base,
                                       name=meta.get("scenario", "scenario"))
     raise ScenarioError(str(rec.path) if hasattr(rec, "path") else "recording",
                         "holds no scenario (neither a scenario_file nor an attachment)")

@@ -14,12 +14,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
-import yaml
 
 from planner.fields import ScenarioError
 from planner.geometry import FloatArray
 from planner.horizon import CostMapData, PlanStatus
 from planner.scenario import Scenario, load_scenario, scenario_from_dict
+from planner.scenario_text import parse_yaml
 from replay.reader import Recording
 from replay.replayer import RecordedSolve, recorded_solves
 from replay.solve_log import TOPIC_ASSIGNMENT, TOPIC_STATE, TOPIC_VISIT
@@ -188,10 +188,10 @@ def recorded_scenario(rec: Recording) -> Scenario:
     if attached is not None:
         base = Path(source).parent if source else rec.path.parent
         try:
-            data = yaml.safe_load(attached.data.decode("utf-8"))
+            data = parse_yaml(attached.data.decode("utf-8"), "attached scenario")
             return scenario_from_dict(data, base_dir=base, name=meta.get("scenario", "scenario"),
                                       source=source)
-        except (yaml.YAMLError, UnicodeDecodeError, ScenarioError) as exc:
+        except (UnicodeDecodeError, ScenarioError) as exc:
             problems.append(f"attached scenario: {exc}")
     if source and Path(source).is_file():
         try:
