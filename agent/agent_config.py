@@ -9,7 +9,8 @@ code 2 on the command line). Relative paths are relative to the config file.
     mavlink_url: udpin://127.0.0.1:14540  # MAVSDK connection URL of the autopilot
     zenoh: zenoh-peer.json5               # zenoh config file, or an inline mapping
     swarm: demo                           # swarm name: keys live under skein/<swarm>/
-    recording: out/uav1.mcap              # optional: record every solve (MCAP)
+    recording: out/uav1.mcap              # optional: record every solve (MCAP); never
+                                          # overwritten: a restart writes uav1-1.mcap
     time_scale: 1.0                       # optional: the vehicle runs this much faster
     takeoff: true                         # optional: arm and take off at start
     # optional tuning, defaults shown:
@@ -19,11 +20,14 @@ code 2 on the command line). Relative paths are relative to the config file.
     state_rate_hz: 10                     # UavState publications, >= 5
     link_timeout_s: 1.0                   # no telemetry for this long [s, wall]: link lost
     connect_timeout_s: 30.0               # wait this long for the autopilot at start [s, wall]
+    recording_max_file_mb: 64             # rotate the recording into a new part at this size
 """
 
 from __future__ import annotations
 
 import math
+import os
+import tempfile
 from collections.abc import Mapping
 from dataclasses import dataclass
 from pathlib import Path
@@ -75,6 +79,12 @@ class AgentConfig:
     state_rate_hz: float = 10.0
     link_timeout_s: float = 1.0
     connect_timeout_s: float = 30.0
+    recording_max_file_mb: float = 64.0
+    """A recording file this large is finished and the next part begun [MiB]."""
+
+    @property
+    def recording_max_file_bytes(self) -> int:
+        return int(self.recording_max_file_mb * (1 << 20))
 
 
 class _Missing:
@@ -171,12 +181,15 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
                              0.1, 30.0)
     connect_timeout = _in_range(top.get("connect_timeout_s", as_float, 30.0),
                                 "connect_timeout_s", 0.5, 3600.0)
+    max_file_mb = _in_range(top.get("recording_max_file_mb", as_float, 64.0),
+                            "recording_max_file_mb", 1.0, 65536.0)
     top.done()
     return AgentConfig(
         uav_id=str(file_uav), scenario=scenario, mavlink_url=str(url), zenoh=zenoh, swarm=swarm,
         recording=recording, time_scale=time_scale, takeoff=takeoff,
         takeoff_altitude_m=takeoff_alt, budget_s=budget, setpoint_rate_hz=sp_rate,
         state_rate_hz=st_rate, link_timeout_s=link_timeout, connect_timeout_s=connect_timeout,
+        recording_max_file_mb=max_file_mb,
     )
 
 
@@ -209,6 +222,20 @@ def load_agent_config(
                             mavlink_url=mavlink_url)
 
 
+def check_recording_dir(directory: Path) -> None:
+    """The recording's folder exists (or is made) and takes a new file; else an
+    :class:`AgentConfigError` naming ``recording`` (one line at start-up, not a traceback
+    once flying)."""
+    try:
+        directory.mkdir(parents=True, exist_ok=True)
+        fd, probe = tempfile.mkstemp(dir=directory, prefix=".skein-probe-")
+        os.close(fd)
+        os.unlink(probe)
+    except OSError as exc:
+        reason = exc.strerror or type(exc).__name__
+        raise AgentConfigError("recording", f"cannot write in {directory} ({reason})") from None
+
+
 def wall_period_s(sim_period_s: float, time_scale: float) -> float:
     """A scenario-time period [s] in wall seconds at `time_scale`."""
     if not (math.isfinite(time_scale) and time_scale > 0.0):
@@ -219,6 +246,7 @@ def wall_period_s(sim_period_s: float, time_scale: float) -> float:
 __all__ = [
     "AgentConfig",
     "AgentConfigError",
+    "check_recording_dir",
     "config_from_dict",
     "load_agent_config",
     "wall_period_s",

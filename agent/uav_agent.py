@@ -341,9 +341,10 @@ class UavAgent:
 
         path = recording_path(self.config.recording, self.uav_id, time.time())
         path.parent.mkdir(parents=True, exist_ok=True)
-        self.recording_path = path
-        self._recorder = SolveRecorder.open(path, self.scenario, source="skein agent",
-                                            uav_id=self.uav_id)
+        self._recorder = SolveRecorder.open(
+            path, self.scenario, source="skein agent", uav_id=self.uav_id,
+            max_file_bytes=self.config.recording_max_file_bytes)
+        self.recording_path = self._recorder.path  # beside an older one, never over it
 
     def _record_solve(self, event: SolveEvent, stamp_ns: int) -> None:
         """In the worker thread: the solve's record, logged at the step's Unix time."""

@@ -32,7 +32,10 @@ widen exactly to float64; tuples become lists).
 
 from __future__ import annotations
 
+import contextlib
+import errno
 import json
+import logging
 import math
 import operator
 import os
@@ -41,7 +44,9 @@ import struct
 import sys
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
+from dataclasses import dataclass
+from enum import StrEnum
 from importlib import metadata as importlib_metadata
 from pathlib import Path
 from types import TracebackType
@@ -53,19 +58,25 @@ from mcap.writer import CompressionType, IndexType, Writer
 __all__ = [
     "FORMAT",
     "MESSAGE_ENCODING",
+    "PART_METADATA_NAME",
     "RECORDING_METADATA_NAME",
     "SCHEMA_ENCODING",
+    "IfExists",
     "PayloadError",
     "Recorder",
     "RecorderClosedError",
     "RecorderError",
+    "RecorderHealth",
     "SchemaConflictError",
     "UnknownTopicError",
     "decode_payload",
     "encode_payload",
     "from_json_value",
+    "part_path",
     "to_json_value",
 ]
+
+_log = logging.getLogger(__name__)
 
 FORMAT = "skein-mcap-json/1"
 """Format tag written in the recording metadata; bump on incompatible change."""
@@ -73,6 +84,9 @@ FORMAT = "skein-mcap-json/1"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
 RECORDING_METADATA_NAME = "skein.recording"
+PART_METADATA_NAME = "skein.part"
+"""Metadata of the second and later parts of a rotated recording (part, first and
+previous file names)."""
 
 _UINT64_MAX = 2**64 - 1
 _CANONICAL_NAN_BITS = 0x7FF8000000000000
@@ -340,6 +354,143 @@ def _schema_bytes(schema: Mapping[str, Any] | bytes | str) -> bytes:
     return json.dumps(schema, allow_nan=False, ensure_ascii=False).encode("utf-8")
 
 
+class IfExists(StrEnum):
+    """What a new recording does when its file already exists."""
+
+    ERROR = "error"
+    """Raise `FileExistsError`."""
+    NEW_NAME = "new_name"
+    """Write to the first free ``<stem>-<n><suffix>`` beside it (n = 1, 2, ...)."""
+    OVERWRITE = "overwrite"
+    """Replace it (an explicit output of an offline run, never an agent's recording)."""
+
+
+@dataclass(frozen=True)
+class RecorderHealth:
+    """How well the recording keeps up with the disk."""
+
+    write_errors: int
+    """Failed attempts to hand bytes to the operating system (each one is retried)."""
+    last_error: str | None
+    """The latest failure's errno name (``ENOSPC``, ``EIO``, ...); None if none yet."""
+    unwritten_bytes: int
+    """Bytes accepted and held in memory because the file refused them; retried."""
+    dropped_messages: int
+    """Messages refused because `unwritten_bytes` reached the recorder's cap."""
+    parts: int
+    """Files written so far (1 + the rotations)."""
+
+    @property
+    def degraded(self) -> bool:
+        """Some bytes wait for the disk, or some messages were lost."""
+        return self.unwritten_bytes > 0 or self.dropped_messages > 0
+
+
+def _errno_name(exc: OSError) -> str:
+    return errno.errorcode.get(exc.errno or 0, type(exc).__name__)
+
+
+class _Sink:
+    """The file under the MCAP writer: takes every byte, hands them to the OS when it can.
+
+    The writer only ever sees a stream that accepts (bytes wait here in order), so a full
+    disk never leaves the MCAP byte stream half written: once the OS takes bytes again
+    the file continues exactly where it stopped. Failed attempts are counted and retried
+    no sooner than `retry_s` later.
+    """
+
+    def __init__(self, fd: int, path: Path, clock: Callable[[], float], retry_s: float) -> None:
+        self.fd = fd
+        self.path = path
+        self._clock = clock
+        self._retry_s = retry_s
+        self._pending = bytearray()
+        self._position = 0
+        self._retry_at = -math.inf
+        self.errors = 0
+        self.last_error: str | None = None
+
+    # The three methods the MCAP writer uses.
+    def write(self, data: bytes | bytearray | memoryview) -> int:
+        self._pending += data
+        self._position += len(data)
+        return len(data)
+
+    def tell(self) -> int:
+        return self._position
+
+    def flush(self) -> None:
+        self.drain()
+
+    @property
+    def pending_bytes(self) -> int:
+        return len(self._pending)
+
+    def drain(self, *, force: bool = False) -> bool:
+        """Write what is pending; False when some is left (the error is counted)."""
+        if not self._pending:
+            return True
+        if not force and self._clock() < self._retry_at:
+            return False
+        written = 0
+        view = memoryview(self._pending)
+        try:
+            while written < len(view):
+                written += os.write(self.fd, view[written:])
+        except OSError as exc:
+            self._failed(exc)
+        finally:
+            view.release()
+            del self._pending[:written]
+        return not self._pending
+
+    def fsync(self) -> None:
+        try:
+            os.fsync(self.fd)
+        except OSError as exc:
+            self._failed(exc)
+
+    def close(self) -> None:
+        try:
+            os.close(self.fd)
+        except OSError as exc:
+            self._failed(exc)
+
+    def _failed(self, exc: OSError) -> None:
+        self.errors += 1
+        self.last_error = _errno_name(exc)
+        self._retry_at = self._clock() + self._retry_s
+        if self.errors == 1 or self.errors % 100 == 0:
+            _log.warning("recording %s: write failed (%s), %d bytes kept and retried "
+                         "(%d failures so far)", self.path, self.last_error,
+                         len(self._pending), self.errors)
+
+
+def _create(path: Path, if_exists: IfExists) -> tuple[int, Path]:
+    """Open a new file for writing: the descriptor and the path actually used."""
+    flags = os.O_WRONLY | os.O_CREAT | getattr(os, "O_CLOEXEC", 0)
+    if if_exists is IfExists.OVERWRITE:
+        return os.open(path, flags | os.O_TRUNC, 0o644), path
+    try:
+        return os.open(path, flags | os.O_EXCL, 0o644), path
+    except FileExistsError:
+        if if_exists is IfExists.ERROR:
+            raise
+    for n in range(1, 10_000):
+        candidate = path.with_name(f"{path.stem}-{n}{path.suffix}")
+        try:
+            return os.open(candidate, flags | os.O_EXCL, 0o644), candidate
+        except FileExistsError:
+            continue
+    raise FileExistsError(f"{path}: no free name from -1 to -9999")
+
+
+def part_path(first: Path, part: int) -> Path:
+    """The file of part ``part`` (2, 3, ...) of a rotated recording whose first file is
+    ``first``: ``<stem>.part<NNN><suffix>`` beside it."""
+    return first.with_name(f"{first.stem}.part{part:03d}{first.suffix}")
+
+
 class Recorder:
     """Writes JSON messages to an MCAP file, one JSON schema per message type.
 
@@ -347,9 +498,15 @@ class Recorder:
     The recorder's own `clock` (seconds, monotonic) only paces its flushes; inject
     a fake one in tests. Thread-safe: writes may come from several threads.
 
+    Loses nothing it can keep: a write the file refuses (a full disk, an I/O error)
+    never raises; the bytes wait in memory, in order, and are retried at least every
+    `retry_interval_s` (see :attr:`health`). Only when `max_unwritten_bytes` wait are
+    new messages refused, and counted. `close()` never raises either.
+
     Args:
-        path: file to create. An existing file is an error (`FileExistsError`) unless
-            `overwrite`: a restarted agent must not wipe the recording of its crash.
+        path: file to create. What an existing file means is `if_exists`; the
+            default is an error: a restarted agent must not wipe the recording of its
+            crash (it uses `IfExists.NEW_NAME`). :attr:`path` is the file used.
         chunk_size: close a chunk once its uncompressed size exceeds this many bytes.
         compression: ``"auto"`` (zstd, else lz4, else none), ``"zstd"``, ``"lz4"``, ``"none"``.
         flush_interval_s: close the open chunk and hand the file to the OS when this
@@ -364,7 +521,14 @@ class Recorder:
             older than that.
         metadata: extra MCAP metadata records written at the start, name -> {key: value}.
         clock: monotonic time in seconds; defaults to `time.monotonic`.
-        overwrite: replace an existing file at `path`.
+        if_exists: see `IfExists`.
+        max_file_bytes: rotate: once a file holds this many bytes, finish it (summary
+            and footer, a complete MCAP file) and go on in the next part,
+            :func:`part_path`. Every part starts with the metadata, the attachments
+            and every registered schema and channel, so each one reads on its own.
+            ``None``: one file.
+        max_unwritten_bytes: cap on the bytes held in memory while the file refuses them.
+        retry_interval_s: least time between two attempts after a failed write.
     """
 
     def __init__(
@@ -380,7 +544,10 @@ class Recorder:
         background_flush: bool = False,
         metadata: Mapping[str, Mapping[str, str]] | None = None,
         clock: Callable[[], float] = time.monotonic,
-        overwrite: bool = False,
+        if_exists: IfExists = IfExists.ERROR,
+        max_file_bytes: int | None = None,
+        max_unwritten_bytes: int = 32 << 20,
+        retry_interval_s: float = 0.5,
     ) -> None:
         if chunk_size < 1:
             raise ValueError(f"chunk_size must be >= 1 byte, got {chunk_size}")
@@ -394,63 +561,49 @@ class Recorder:
             raise ValueError(f"flush_every_bytes must be >= 1, got {flush_every_bytes}")
         if background_flush and flush_interval_s is None:
             raise ValueError("background_flush needs a flush_interval_s")
-        codec = _compression(compression)
-
-        self._path = Path(path)
+        if max_file_bytes is not None and max_file_bytes < 1:
+            raise ValueError(f"max_file_bytes must be >= 1 or None, got {max_file_bytes}")
+        if max_unwritten_bytes < 0:
+            raise ValueError(f"max_unwritten_bytes must be >= 0, got {max_unwritten_bytes}")
+        if not (math.isfinite(retry_interval_s) and retry_interval_s >= 0):
+            raise ValueError(f"retry_interval_s must be >= 0, got {retry_interval_s}")
+        self._codec = _compression(compression)
+        self._chunk_size = chunk_size
         self._flush_interval_s = flush_interval_s
         self._flush_every_messages = flush_every_messages
         self._flush_every_bytes = flush_every_bytes
         self._fsync = fsync
         self._clock = clock
+        self._max_file_bytes = max_file_bytes
+        self._max_unwritten = max_unwritten_bytes
+        self._retry_s = retry_interval_s
+        self._user_metadata = {name: dict(record) for name, record in (metadata or {}).items()}
         self._lock = threading.RLock()
         self._schemas: dict[str, tuple[int, bytes]] = {}
         self._channels: dict[str, tuple[int, str]] = {}
+        self._channel_metadata: dict[str, dict[str, str]] = {}
         self._sequence: dict[int, int] = {}
+        self._attachments: list[tuple[int, int, str, str, bytes]] = []
+        self._retiring: list[_Sink] = []
         self._closed = False
         self._messages = 0
         self._payload_bytes = 0
         self._pending_messages = 0
         self._pending_bytes = 0
         self._flushes = 0
+        self._dropped = 0
+        self._errors_done = 0  # write errors of the sinks already closed
+        self._last_error: str | None = None
+        self._group_depth = 0
+        self._part = 1
 
-        self._file = open(self._path, "wb" if overwrite else "xb")  # noqa: SIM115 - see close()
+        fd, self._path = _create(Path(path), if_exists)
+        self._first_path = self._path
+        self._paths = [self._path]
         try:
-            self._writer = Writer(
-                self._file,
-                chunk_size=chunk_size,
-                compression=codec,
-                index_types=IndexType.ALL,
-                repeat_channels=True,
-                repeat_schemas=True,
-                use_statistics=True,
-                use_summary_offsets=True,
-                enable_crcs=True,
-            )
-            version = _software_version()
-            self._writer.start(profile="", library=f"skein/{version} mcap-python/{_mcap_version()}")
-            self._writer.add_metadata(
-                RECORDING_METADATA_NAME,
-                {
-                    "format": FORMAT,
-                    "software": "skein",
-                    "software_version": version,
-                    "python": sys.version.split()[0],
-                    "mcap": _mcap_version(),
-                    "compression": codec.name.lower(),
-                    "message_encoding": MESSAGE_ENCODING,
-                    "schema_encoding": SCHEMA_ENCODING,
-                    "float_encoding": (
-                        "finite: JSON number (repr round trip); +inf 'Infinity', -inf "
-                        "'-Infinity', NaN 0x7ff8000000000000 'NaN', other NaN "
-                        "'NaN:0x<16 hex bits>'; strings of those forms get one leading '~'"
-                    ),
-                },
-            )
-            for name, record in (metadata or {}).items():
-                self.add_metadata(name, record)
-            self._file.flush()
+            self._start_part(fd, self._path)
         except BaseException:
-            self._file.close()
+            os.close(fd)
             raise
         self._last_flush = self._clock()
 
@@ -462,11 +615,80 @@ class Recorder:
             )
             self._thread.start()
 
+    def _start_part(self, fd: int, path: Path) -> None:
+        """A new file on `fd`: header, metadata, attachments, schemas and channels."""
+        self._sink = _Sink(fd, path, self._clock, self._retry_s)
+        self._writer = Writer(
+            self._sink,  # type: ignore[arg-type]  # write/tell/flush is all it needs
+            chunk_size=self._chunk_size,
+            compression=self._codec,
+            index_types=IndexType.ALL,
+            repeat_channels=True,
+            repeat_schemas=True,
+            use_statistics=True,
+            use_summary_offsets=True,
+            enable_crcs=True,
+        )
+        version = _software_version()
+        self._writer.start(profile="", library=f"skein/{version} mcap-python/{_mcap_version()}")
+        self._writer.add_metadata(
+            RECORDING_METADATA_NAME,
+            {
+                "format": FORMAT,
+                "software": "skein",
+                "software_version": version,
+                "python": sys.version.split()[0],
+                "mcap": _mcap_version(),
+                "compression": self._codec.name.lower(),
+                "message_encoding": MESSAGE_ENCODING,
+                "schema_encoding": SCHEMA_ENCODING,
+                "float_encoding": (
+                    "finite: JSON number (repr round trip); +inf 'Infinity', -inf "
+                    "'-Infinity', NaN 0x7ff8000000000000 'NaN', other NaN "
+                    "'NaN:0x<16 hex bits>'; strings of those forms get one leading '~'"
+                ),
+            },
+        )
+        for name, record in self._user_metadata.items():
+            self._check_metadata(name, record)
+            self._writer.add_metadata(name, record)
+        if self._part > 1:
+            self._writer.add_metadata(PART_METADATA_NAME, {
+                "part": str(self._part), "first_file": self._first_path.name,
+                "previous_file": self._paths[-2].name})
+        for create_time, log_time, name, media_type, data in self._attachments:
+            self._writer.add_attachment(create_time, log_time, name, media_type, data)
+        schema_ids: dict[str, int] = {}
+        for schema_name, (_, data) in self._schemas.items():
+            schema_ids[schema_name] = self._writer.register_schema(
+                schema_name, SCHEMA_ENCODING, data)
+        channels: dict[str, tuple[int, str]] = {}
+        sequence: dict[int, int] = {}
+        for topic, (old_id, schema_name) in self._channels.items():
+            new_id = self._writer.register_channel(
+                topic, MESSAGE_ENCODING, schema_ids[schema_name], self._channel_metadata[topic])
+            channels[topic] = (new_id, schema_name)
+            sequence[new_id] = self._sequence[old_id]
+        self._schemas = {n: (schema_ids[n], d) for n, (_, d) in self._schemas.items()}
+        self._channels, self._sequence = channels, sequence
+        self._sink.drain(force=True)
+
     # ------------------------------------------------------------------ properties
 
     @property
     def path(self) -> Path:
+        """The file being written (the latest part once rotated)."""
         return self._path
+
+    @property
+    def paths(self) -> tuple[Path, ...]:
+        """Every file of this recording so far, first to latest."""
+        return tuple(self._paths)
+
+    @property
+    def part(self) -> int:
+        """The part being written: 1, then 2, 3, ... after each rotation."""
+        return self._part
 
     @property
     def closed(self) -> bool:
@@ -491,6 +713,21 @@ class Recorder:
     def topics(self) -> dict[str, str]:
         """Registered topics and their schema names."""
         return {topic: name for topic, (_, name) in self._channels.items()}
+
+    @property
+    def health(self) -> RecorderHealth:
+        """Write errors, bytes waiting for the disk, messages lost; see `RecorderHealth`."""
+        with self._lock:
+            sinks = [*self._retiring, self._sink]
+            last = next((s.last_error for s in reversed(sinks) if s.last_error),
+                        self._last_error)
+            return RecorderHealth(
+                write_errors=self._errors_done + sum(s.errors for s in sinks),
+                last_error=last,
+                unwritten_bytes=sum(s.pending_bytes for s in sinks),
+                dropped_messages=self._dropped,
+                parts=self._part,
+            )
 
     # ------------------------------------------------------------------ registration
 
@@ -534,14 +771,29 @@ class Recorder:
                 self._schemas[schema_name] = (schema_id, data)
             else:
                 schema_id = known[0]
+            channel_metadata = dict(metadata or {})
             channel_id = self._writer.register_channel(
-                topic, MESSAGE_ENCODING, schema_id, dict(metadata or {})
+                topic, MESSAGE_ENCODING, schema_id, channel_metadata
             )
             self._channels[topic] = (channel_id, schema_name)
+            self._channel_metadata[topic] = channel_metadata
             self._sequence[channel_id] = 0
             return channel_id
 
     # ------------------------------------------------------------------ writing
+
+    @contextlib.contextmanager
+    def group(self) -> Iterator[None]:
+        """Writes that must land in the same part (a solve and the inputs it names):
+        a due rotation happens on entry, never inside. Holds the recorder's lock."""
+        with self._lock:
+            if self._group_depth == 0 and not self._closed:
+                self._rotate_if_due()
+            self._group_depth += 1
+            try:
+                yield
+            finally:
+                self._group_depth -= 1
 
     def write(
         self,
@@ -554,7 +806,8 @@ class Recorder:
 
         `payload` is a mapping (encoded by `encode_payload`) or bytes that are already
         a UTF-8 JSON object (checked, then stored verbatim, e.g. a zenoh sample as
-        received). `publish_time_ns` defaults to `log_time_ns`.
+        received). `publish_time_ns` defaults to `log_time_ns`. A file that refuses
+        the bytes does not make this raise (see the class docstring).
         """
         log_time = _time_ns(log_time_ns, "log_time_ns")
         publish_time = (
@@ -577,6 +830,11 @@ class Recorder:
             self._check_open()
             if topic not in self._channels:
                 raise UnknownTopicError(f"topic {topic!r} was not registered")
+            if self._group_depth == 0:
+                self._rotate_if_due()
+            if self._unwritten_bytes() >= self._max_unwritten and not self._drain():
+                self._dropped += 1
+                return
             channel_id = self._channels[topic][0]
             sequence = self._sequence[channel_id]
             self._sequence[channel_id] = (sequence + 1) & 0xFFFFFFFF
@@ -587,8 +845,8 @@ class Recorder:
                 publish_time=publish_time,
                 sequence=sequence,
             )
-            # A chunk the writer closed by size is now in the file's buffer: pass it on.
-            self._file.flush()
+            # A chunk the writer closed by size is now in the sink: pass it on.
+            self._drain()
             self._messages += 1
             self._payload_bytes += len(data)
             self._pending_messages += 1
@@ -596,16 +854,21 @@ class Recorder:
             if self._flush_due():
                 self._flush_locked()
 
-    def add_metadata(self, name: str, record: Mapping[str, str]) -> None:
-        """Write an MCAP metadata record (string keys and values)."""
-        data = dict(record)
-        for k, v in data.items():
+    @staticmethod
+    def _check_metadata(name: str, record: Mapping[str, str]) -> None:
+        for k, v in record.items():
             if not isinstance(k, str) or not isinstance(v, str):
                 raise PayloadError(f"metadata {name!r}: keys and values must be str ({k!r})")
+
+    def add_metadata(self, name: str, record: Mapping[str, str]) -> None:
+        """Write an MCAP metadata record (string keys and values); repeated in every part."""
+        data = dict(record)
+        self._check_metadata(name, data)
         with self._lock:
             self._check_open()
             self._writer.add_metadata(name, data)
-            self._file.flush()
+            self._user_metadata[name] = data
+            self._drain()
 
     def add_attachment(
         self,
@@ -616,13 +879,15 @@ class Recorder:
         media_type: str = "application/octet-stream",
         create_time_ns: int = 0,
     ) -> None:
-        """Write an MCAP attachment (e.g. the scenario file the flight used)."""
+        """Write an MCAP attachment (e.g. the scenario file the flight used); repeated in
+        every part."""
         log_time = _time_ns(log_time_ns, "log_time_ns")
         create_time = _time_ns(create_time_ns, "create_time_ns")
         with self._lock:
             self._check_open()
             self._writer.add_attachment(create_time, log_time, name, media_type, bytes(data))
-            self._file.flush()
+            self._attachments.append((create_time, log_time, name, media_type, bytes(data)))
+            self._drain()
 
     def attach_file(
         self,
@@ -646,23 +911,69 @@ class Recorder:
             name or p.name, p.read_bytes(), log_time_ns=log_time_ns, media_type=media_type
         )
 
+    # ------------------------------------------------------------------ disk
+
+    def _unwritten_bytes(self) -> int:
+        return self._sink.pending_bytes + sum(s.pending_bytes for s in self._retiring)
+
+    def _drain(self, *, force: bool = False) -> bool:
+        """Hand pending bytes to the OS (finished parts first); False if some are left."""
+        if self._retiring:
+            for sink in list(self._retiring):
+                if sink.drain(force=force):
+                    sink.fsync()
+                    self._retire(sink)
+        return self._sink.drain(force=force) and not self._retiring
+
+    def _retire(self, sink: _Sink) -> None:
+        sink.close()
+        self._retiring.remove(sink)
+        self._errors_done += sink.errors
+        self._last_error = sink.last_error or self._last_error
+
+    def _rotate_if_due(self) -> None:
+        if self._max_file_bytes is None or self._sink.tell() < self._max_file_bytes:
+            return
+        try:
+            fd, path = _create(part_path(self._first_path, self._part + 1), IfExists.NEW_NAME)
+        except OSError as exc:
+            # No next file (yet): count it, keep writing this part, try again later.
+            self._sink._failed(exc)
+            return
+        self._writer.finish()
+        old = self._sink
+        if old.drain(force=True):
+            old.fsync()
+            old.close()
+            self._errors_done += old.errors
+            self._last_error = old.last_error or self._last_error
+        else:
+            self._retiring.append(old)
+        self._part += 1
+        self._paths.append(path)
+        self._path = path
+        self._start_part(fd, path)
+        _log.info("recording: part %d in %s", self._part, path)
+
     # ------------------------------------------------------------------ flushing
 
     def flush(self) -> None:
         """Close the open chunk (if any) and hand everything to the OS now."""
         with self._lock:
             self._check_open()
-            self._flush_locked()
+            self._flush_locked(force=True)
 
     def poll(self) -> bool:
         """Flush if the flush interval has passed; return whether it flushed.
 
         For callers that prefer their own timer (e.g. an asyncio task) to the
-        background thread.
+        background thread. Also retries bytes the file refused earlier.
         """
         with self._lock:
             if self._closed or self._flush_interval_s is None:
                 return False
+            if self._unwritten_bytes():
+                self._drain()
             if not self._pending_messages:
                 return False
             if self._clock() - self._last_flush < self._flush_interval_s:
@@ -682,10 +993,12 @@ class Recorder:
             and self._clock() - self._last_flush >= self._flush_interval_s
         )
 
-    def _flush_locked(self) -> None:
-        self._writer.flush()
-        if self._fsync:
-            os.fsync(self._file.fileno())
+    def _flush_locked(self, *, force: bool = False) -> None:
+        self._writer.flush()  # the open chunk into the sink (the sink's flush drains)
+        if force:
+            self._drain(force=True)
+        if self._fsync and not self._sink.pending_bytes:
+            self._sink.fsync()
         self._pending_messages = 0
         self._pending_bytes = 0
         self._last_flush = self._clock()
@@ -696,12 +1009,16 @@ class Recorder:
         if interval is None:  # excluded by __init__
             return
         while not self._stop.wait(interval / 2):
-            self.poll()
+            try:
+                self.poll()
+            except Exception:  # the thread must outlive anything; the writes report it
+                _log.exception("recording %s: background flush failed", self._path)
 
     # ------------------------------------------------------------------ closing
 
     def close(self) -> None:
-        """Finish the file (summary, indexes, footer), fsync it and close it. Idempotent."""
+        """Finish the file (summary, indexes, footer), fsync it and close it. Idempotent,
+        and never raises: what the disk still refuses is logged and left out."""
         if self._thread is not None:
             self._stop.set()
             self._thread.join()
@@ -712,10 +1029,16 @@ class Recorder:
             self._closed = True
             try:
                 self._writer.finish()
-                self._file.flush()
-                os.fsync(self._file.fileno())
-            finally:
-                self._file.close()
+            except Exception:
+                _log.exception("recording %s: cannot finish the file", self._path)
+            for sink in [*self._retiring, self._sink]:
+                if sink.drain(force=True):
+                    sink.fsync()
+                else:
+                    _log.error("recording %s: %d bytes could not be written (%s)",
+                               sink.path, sink.pending_bytes, sink.last_error)
+                sink.close()
+            self._retiring = [s for s in self._retiring if s.pending_bytes]
 
     def _check_open(self) -> None:
         if self._closed:

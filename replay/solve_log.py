@@ -37,7 +37,7 @@ from planner.horizon.types import CostMapData
 from planner.mission import SolveEvent
 from planner.scenario import Scenario
 from replay import foxglove
-from replay.recorder import Recorder
+from replay.recorder import IfExists, Recorder, RecorderHealth
 
 FORMAT_VERSION = 1
 
@@ -158,6 +158,7 @@ class SolveRecorder:
         self._cost_maps: set[str] = set()
         self._scene_version = -1
         self._received_topics: set[str] = set()
+        self._part = recorder.part
         for name, schema in SCHEMAS.items():
             topic = {"skein.Solve": TOPIC_SOLVE, "skein.ObstacleSet": TOPIC_OBSTACLES,
                      "skein.CostMap": TOPIC_COSTMAP, "skein.VehicleState": TOPIC_STATE,
@@ -170,22 +171,50 @@ class SolveRecorder:
 
     @classmethod
     def open(cls, path: str | Path, scenario: Scenario | None, *, source: str,
-             uav_id: str | None = None, overwrite: bool = True) -> SolveRecorder:
+             uav_id: str | None = None, if_exists: IfExists = IfExists.NEW_NAME,
+             max_file_bytes: int | None = None) -> SolveRecorder:
+        """A new recording at ``path`` (by default beside an existing one, never over it;
+        :attr:`path` is the file used), rotated every ``max_file_bytes`` when given."""
         meta = {"source": source, "format": str(FORMAT_VERSION)}
         if scenario is not None:
             meta["scenario"] = scenario.name
             meta["scenario_file"] = scenario.source
         if uav_id is not None:
             meta["uav_id"] = uav_id
-        rec = Recorder(path, metadata={"skein.solves": meta}, overwrite=overwrite,
-                       background_flush=True, chunk_size=32 * 1024)
+        rec = Recorder(path, metadata={"skein.solves": meta}, if_exists=if_exists,
+                       background_flush=True, chunk_size=32 * 1024,
+                       max_file_bytes=max_file_bytes)
         if scenario is not None and scenario.source and Path(scenario.source).is_file():
             rec.attach_file(scenario.source, log_time_ns=0, name="scenario",
                             media_type="application/yaml")
         return cls(rec, source=source, scenario=scenario)
 
+    @property
+    def path(self) -> Path:
+        """The file being written (the latest part once rotated)."""
+        return self._rec.path
+
+    @property
+    def paths(self) -> tuple[Path, ...]:
+        """Every file of the recording so far (more than one once rotated)."""
+        return self._rec.paths
+
+    @property
+    def health(self) -> RecorderHealth:
+        return self._rec.health
+
     def close(self) -> None:
+        """Finish the recording; never raises (see :meth:`Recorder.close`)."""
         self._rec.close()
+
+    def _part_started(self) -> None:
+        """In a new part (a rotation), the obstacle sets, cost maps and the scene are
+        written again before the solves that name them, so that each part replays alone."""
+        if self._rec.part != self._part:
+            self._part = self._rec.part
+            self._obstacle_digests.clear()
+            self._cost_maps.clear()
+            self._scene_version = -1
 
     def __enter__(self) -> SolveRecorder:
         return self
@@ -196,22 +225,25 @@ class SolveRecorder:
     # ------------------------------------------------------------------ solves
 
     def solve(self, event: SolveEvent, *, t_ns: int | None = None) -> None:
-        """One solve; ``t_ns`` defaults to the event's simulated time."""
+        """One solve; ``t_ns`` defaults to the event's simulated time. The solve and the
+        obstacle set and cost maps it names land in the same part of the recording."""
         log_ns = _ns(event.t) if t_ns is None else int(t_ns)
         inp, res = event.inp, event.result
-        obs_id = self._obstacles(inp.obstacles, event.obstacle_map_version, log_ns)
-        for g in inp.goals:
-            self._cost_map(g.cost_map, log_ns)
-        self._rec.write(TOPIC_SOLVE, log_ns, {
-            "format": FORMAT_VERSION, "source": self._source, "uav_id": event.uav_id,
-            "step": event.step, "t_s": event.t,
-            "obstacle_map_version": event.obstacle_map_version, "obstacles_digest": obs_id,
-            "resort": res.status.value,
-            "input": compact_input(inp, obs_id), "result": res.to_dict(),
-        })
-        self._horizon(event.uav_id, res, log_ns)
-        self.state(event.uav_id, log_ns, inp.position, inp.velocity)
-        self.setpoint(event.uav_id, log_ns, res.setpoint.velocity, res.status.value)
+        with self._rec.group():
+            self._part_started()
+            obs_id = self._obstacles(inp.obstacles, event.obstacle_map_version, log_ns)
+            for g in inp.goals:
+                self._cost_map(g.cost_map, log_ns)
+            self._rec.write(TOPIC_SOLVE, log_ns, {
+                "format": FORMAT_VERSION, "source": self._source, "uav_id": event.uav_id,
+                "step": event.step, "t_s": event.t,
+                "obstacle_map_version": event.obstacle_map_version, "obstacles_digest": obs_id,
+                "resort": res.status.value,
+                "input": compact_input(inp, obs_id), "result": res.to_dict(),
+            })
+            self._horizon(event.uav_id, res, log_ns)
+            self.state(event.uav_id, log_ns, inp.position, inp.velocity)
+            self.setpoint(event.uav_id, log_ns, res.setpoint.velocity, res.status.value)
 
     def _obstacles(self, obstacles: ObstacleSet, version: int, t_ns: int) -> str:
         # The set's own digest is computed once and cached on the set itself, so it is

@@ -33,6 +33,7 @@ from replay.reader import (
 from replay.recorder import (
     FORMAT,
     RECORDING_METADATA_NAME,
+    IfExists,
     PayloadError,
     Recorder,
     RecorderClosedError,
@@ -254,7 +255,7 @@ def test_closed_recorder_refuses_and_close_is_idempotent(tmp_path: Path) -> None
     with pytest.raises(FileExistsError):
         Recorder(tmp_path / "r.mcap")  # a recording is never overwritten by accident
     assert len(list(read_messages(tmp_path / "r.mcap"))) == 0
-    Recorder(tmp_path / "r.mcap", overwrite=True).close()
+    Recorder(tmp_path / "r.mcap", if_exists=IfExists.OVERWRITE).close()
 
 
 def test_numpy_values_become_plain_json(tmp_path: Path) -> None:

@@ -25,7 +25,7 @@ import replay.resim as resim
 import replay.resim_flight as resim_flight
 from replay.golden import GOLDEN_SCENARIOS, golden_path
 from replay.reader import RecordedMessage, Recording
-from replay.recorder import RECORDING_METADATA_NAME, Recorder
+from replay.recorder import RECORDING_METADATA_NAME, IfExists, Recorder
 from replay.solve_log import TOPIC_ASSIGNMENT, TOPIC_SOLVE, TOPIC_STATE
 from tests import agent_harness
 
@@ -75,7 +75,7 @@ def rewrite(src: Path, dst: Path, edit: Callable[[RecordedMessage], dict[str, An
     rec = Recording(src)
     meta = {k: v for k, v in rec.metadata().items() if k != RECORDING_METADATA_NAME}
     schemas = rec.schemas()
-    with Recorder(dst, metadata=meta, overwrite=True) as out:
+    with Recorder(dst, metadata=meta, if_exists=IfExists.OVERWRITE) as out:
         for a in rec.attachments():
             out.add_attachment(a.name, a.data, log_time_ns=a.log_time_ns,
                                media_type=a.media_type)

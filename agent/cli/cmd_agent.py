@@ -29,10 +29,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
+    import time
 
-    from agent.agent_config import load_agent_config
+    from agent.agent_config import check_recording_dir, load_agent_config
     from agent.sdnotify import SdNotifier
-    from agent.uav_agent import UavAgent
+    from agent.uav_agent import UavAgent, recording_path
     from agent.vehicle import VehicleConnectionError
     from comms.config import CommsConfigError
     from planner.scenario import load_scenario
@@ -42,6 +43,8 @@ def run(args: argparse.Namespace) -> int:
     config = load_agent_config(args.config, uav_id=args.uav_id, mavlink_url=args.mavlink_url)
     scenario = load_scenario(config.scenario)
     agent = UavAgent(config, scenario, notifier=SdNotifier.from_environ())
+    if config.recording is not None:
+        check_recording_dir(recording_path(config.recording, config.uav_id, time.time()).parent)
 
     async def main() -> None:
         stop = asyncio.Event()

@@ -47,9 +47,11 @@ def run(args: argparse.Namespace) -> int:
     recorder = None
     on_solve = None
     if args.record:
+        from replay.recorder import IfExists
         from replay.solve_log import SolveRecorder
 
-        recorder = SolveRecorder.open(args.record, scenario, source="skein plan")
+        recorder = SolveRecorder.open(args.record, scenario, source="skein plan",
+                                      if_exists=IfExists.OVERWRITE)
         recorder.assignment(ma.routes(), makespan_s=ma.result.makespan,
                             mip_gap=ma.result.mip_gap, method=ma.result.method)
         on_solve = recorder.solve
