@@ -73,6 +73,7 @@ from comms.messages import (
     ObstacleDiscovered,
     PlannedHorizon,
     PlanStatus,
+    RecordingState,
     UavState,
     WaypointVisited,
 )
@@ -845,13 +846,29 @@ class UavAgent:
             max_solve_s=capped(self._max_solve), max_setpoint_gap_s=capped(self._gap.max_gap_s),
             fallback_count=self._fallbacks, consecutive_overruns=self._consecutive_overruns,
             dropped_message_count=self.session.decoder.dropped if self.session else 0,
-            detail=detail)
+            detail=detail, **self._link_and_recording_health())
         self._publish(status)
         line = f"{self.mode.value}, epoch {self.route.epoch}, " \
                f"{len(self.route.remaining)} waypoints left" + (f": {detail}" if detail else "")
         if line != self._last_sd_status:
             self._last_sd_status = line
             self.notifier.status(line)
+
+    def _link_and_recording_health(self) -> dict[str, Any]:
+        """The status fields on the recording and on a second commander of the vehicle."""
+        vehicle = self.vehicle
+        foreign = sum(vehicle.telemetry.foreign_commands.values()) if vehicle else 0
+        recorder = self._recorder
+        if self.config.recording is None:
+            state, errors = RecordingState.OFF, 0
+        elif recorder is None:
+            state, errors = RecordingState.FAILED, 0
+        else:
+            health = recorder.health
+            state = RecordingState.DEGRADED if health.degraded else RecordingState.OK
+            errors = health.write_errors
+        return {"recording": state, "recording_write_errors": errors,
+                "foreign_commands": foreign}
 
     # ---- systemd watchdog --------------------------------------------------------------
 

@@ -30,8 +30,8 @@ import asyncio
 import contextlib
 import logging
 import math
-from collections.abc import AsyncIterator, Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import AsyncIterator, Callable, Mapping, Sequence
+from dataclasses import dataclass, field, replace
 from enum import Enum
 from typing import Any
 
@@ -41,6 +41,7 @@ from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
 from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
 
+from comms.autopilot_reports import parse_refusal
 from planner.frames import Vector3, enu_to_ned, ned_to_enu, yaw_enu_to_ned
 
 _log = logging.getLogger(__name__)
@@ -116,6 +117,9 @@ class VehicleTelemetry:
     flight_mode / landed_state: MAVSDK's enum names, e.g. "OFFBOARD", "HOLD"; "IN_AIR".
     connected: MAVSDK's view of the link (heartbeats).
     stamp_s: event-loop time of the latest update of any field.
+    foreign_commands: commands the autopilot reported refusing, by the sender's system id
+        (a second commander on the vehicle's link; from its STATUSTEXT, see
+        `comms.autopilot_reports`).
     """
 
     position_enu_m: Vector3 | None = None
@@ -127,6 +131,7 @@ class VehicleTelemetry:
     landed_state: str = "UNKNOWN"
     connected: bool = False
     stamp_s: float | None = None
+    foreign_commands: Mapping[int, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -280,6 +285,9 @@ class MavsdkVehicle:
         for source, convert in feeds:
             self._spawn(self._follow(source, convert, changed, stamp=True), source)
         # MAVSDK's own link verdict is not vehicle telemetry: it leaves `stamp_s` alone.
+        # What the autopilot says it refused (a second commander): not a vehicle state.
+        self._spawn(self._follow(tel.subscribe_status_text, self._status_text, changed,
+                                 stamp=False), tel.subscribe_status_text)
         connection = system.is_connected_state
         self._spawn(
             self._follow(connection, lambda x: {"connected": bool(x)}, changed, stamp=False),
@@ -307,6 +315,18 @@ class MavsdkVehicle:
             self._telemetry = replace(self._telemetry, **fields)
             async with changed:
                 changed.notify_all()
+
+    def _status_text(self, item: Any) -> dict[str, Any]:
+        refusal = parse_refusal(str(getattr(item, "text", "")))
+        if refusal is None:
+            return {}
+        system_id, count = refusal
+        known = self._telemetry.foreign_commands
+        if count <= known.get(system_id, 0):
+            return {}
+        _log.warning("autopilot refused %d commands from system %d: a second commander on "
+                     "the link", count, system_id)
+        return {"foreign_commands": {**known, system_id: count}}
 
     # ---- state ---------------------------------------------------------------------
 

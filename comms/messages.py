@@ -90,6 +90,15 @@ class AgentMode(StrEnum):
     STALLED = "stalled"  # holding in offboard with waypoints left: planning misses its budget
 
 
+class RecordingState(StrEnum):
+    """How an agent's flight recording is doing."""
+
+    OFF = "off"  # no recording configured
+    OK = "ok"
+    DEGRADED = "degraded"  # the disk refuses writes: bytes wait in memory, or messages lost
+    FAILED = "failed"  # the recorder stopped (the flight goes on unrecorded)
+
+
 class PlanStatus(StrEnum):
     """Which resort of the planning fallback chain produced a plan (architecture.md)."""
 
@@ -478,7 +487,7 @@ class AgentStatus(Message):
     """An agent's health and counters, published at about 1 Hz."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.AgentStatus"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
 
     uav_id: str = field(metadata=meta(Str(), "UAV id"))
     stamp_ns: int = _stamp()
@@ -519,6 +528,22 @@ class AgentStatus(Message):
         metadata=meta(
             Str(id_rule=False, max_length=256), "free text on the current mode; empty when none"
         )
+    )
+    recording: RecordingState = field(
+        default=RecordingState.OFF,
+        metadata=meta(Choice(RecordingState), "state of the agent's flight recording"),
+    )
+    recording_write_errors: int = field(
+        default=0,
+        metadata=meta(Int(), "writes of the recording the disk refused so far (each retried)"),
+    )
+    foreign_commands: int = field(
+        default=0,
+        metadata=meta(
+            Int(),
+            "commands and setpoints the autopilot refused from a system that is not its "
+            "ground station or this agent (a second commander on the MAVLink link)",
+        ),
     )
 
 
@@ -561,6 +586,7 @@ __all__ = [
     "PlanStatus",
     "PlannedHorizon",
     "PolytopeGeometry",
+    "RecordingState",
     "UavState",
     "UavVisits",
     "WaypointVisited",

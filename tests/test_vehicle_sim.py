@@ -165,7 +165,7 @@ class Client:
         self.sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self.sock.bind(("127.0.0.1", 0))
         self.sock.setblocking(False)
-        self.mav = mavlink.MAVLink(None, srcSystem=245, srcComponent=190)
+        self.mav = mavlink.MAVLink(None, srcSystem=255, srcComponent=190)
         self.peer: tuple[str, int] | None = None
 
     @property
@@ -326,7 +326,7 @@ def test_every_command_is_acked(rig: Rig) -> None:
     rig.heartbeat()
     arm = rig.command(400, 1)
     assert arm.result == mavlink.MAV_RESULT_ACCEPTED
-    assert arm.target_system == 245 and arm.target_component == 190
+    assert arm.target_system == 255 and arm.target_component == 190
     assert rig.heartbeat().base_mode & mavlink.MAV_MODE_FLAG_SAFETY_ARMED
     assert rig.command(31000, 1).result == mavlink.MAV_RESULT_UNSUPPORTED
     assert rig.command(400, math.nan).result == mavlink.MAV_RESULT_DENIED

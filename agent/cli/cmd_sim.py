@@ -6,6 +6,7 @@ import argparse
 from pathlib import Path
 from typing import TYPE_CHECKING
 
+from replay.sim.commanders import DEFAULT_COMMANDERS
 from replay.sim.fleet import DEFAULT_2D_ALTITUDE_M
 
 if TYPE_CHECKING:
@@ -22,18 +23,33 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="physics runs this many times faster than real time (default 1)")
     p.add_argument("--altitude-2d", type=float, default=DEFAULT_2D_ALTITUDE_M,
                    help="take-off altitude for 2D missions [m] (default 10)")
+    p.add_argument("--commanders", type=int, nargs="+", default=list(DEFAULT_COMMANDERS),
+                   metavar="SYSID",
+                   help="MAVLink system ids whose commands and setpoints the vehicles obey "
+                        "(default: 1, the agent's MAVSDK, and 255, a ground station); others "
+                        "are refused, counted and reported in a STATUSTEXT")
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from planner.fields import ScenarioError
     from planner.scenario import load_scenario
     from replay.sim.fleet import run_vehicles, vehicle_specs
 
     scenario = load_scenario(args.scenario)
-    specs = vehicle_specs(scenario, args.base_port, args.altitude_2d)
+    if not all(1 <= s <= 255 for s in args.commanders):
+        raise ScenarioError("--commanders", f"system ids must be in 1..255, got "
+                                            f"{args.commanders}")
+    specs = [replace(s, commanders=tuple(args.commanders))
+             for s in vehicle_specs(scenario, args.base_port, args.altitude_2d)]
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)
     stats = run_vehicles(specs, args.time_scale)
     for uav_id, s in stats.items():
+        foreign = sum(s.foreign_commands.values())
         print(f"{uav_id}: {s.setpoints_received} setpoints, largest offboard gap "
-              f"{s.max_offboard_gap_s * 1000:.0f} ms, {s.failsafe_count} failsafes")
+              f"{s.max_offboard_gap_s * 1000:.0f} ms, {s.failsafe_count} failsafes"
+              + (f", {foreign} commands refused from systems "
+                 f"{sorted(s.foreign_commands)}" if foreign else ""))
     return 0

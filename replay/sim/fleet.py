@@ -26,6 +26,7 @@ from typing import TYPE_CHECKING
 from planner.frames import enu_to_ned
 from replay.sim.autopilot import PointMassAutopilot, VehicleLimits
 from replay.sim.clock import Clock, RealTimeClock
+from replay.sim.commanders import DEFAULT_COMMANDERS
 from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint
 from replay.sim.mavlink_vehicle import MavlinkVehicle, VehicleStats
 from replay.sim.udp_link import UdpLink
@@ -64,6 +65,8 @@ class VehicleSpec:
     host: str = "127.0.0.1"
     system_id: int = 1
     params: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
+    commanders: tuple[int, ...] = DEFAULT_COMMANDERS
+    """System ids whose commands it obeys besides its own (`replay.sim.commanders`)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.port < 65536:
@@ -72,6 +75,8 @@ class VehicleSpec:
             raise SimSpecError(f"{self.uav_id}: start_ned_m must be 3 finite numbers")
         if not 1 <= self.system_id <= 255:
             raise SimSpecError(f"{self.uav_id}: system_id must be in 1..255")
+        if not self.commanders or not all(1 <= s <= 255 for s in self.commanders):
+            raise SimSpecError(f"{self.uav_id}: commanders must be system ids in 1..255")
 
     @property
     def vehicle_url(self) -> str:
@@ -111,7 +116,8 @@ def build_vehicle(
     except ValueError as exc:
         raise SimSpecError(f"{spec.uav_id}: {exc}") from exc
     return MavlinkVehicle(
-        model, UdpLink(spec.vehicle_url), clock, system_id=spec.system_id, origin=origin
+        model, UdpLink(spec.vehicle_url), clock, system_id=spec.system_id, origin=origin,
+        commanders=spec.commanders,
     )
 
 

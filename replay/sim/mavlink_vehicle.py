@@ -26,6 +26,11 @@ What it answers (MAVSDK 4 flies it unmodified):
   as unsupported;
 - TIMESYNC requests.
 
+Only its commanders (`replay.sim.commanders`: by default the agent's MAVSDK, system 1,
+the ground station 255 and its own system id) may command it; commands and
+setpoints from any other system id are refused (a COMMAND_ACK DENIED for commands),
+counted in `VehicleStats.foreign_commands` and reported in a STATUSTEXT warning.
+
 Telemetry: LOCAL_POSITION_NED, GLOBAL_POSITION_INT (about `origin`), ATTITUDE,
 EXTENDED_SYS_STATE, SYS_STATUS, HOME_POSITION, GPS_RAW_INT at the rates in
 `DEFAULT_RATES_HZ` (changeable with SET_MESSAGE_INTERVAL), AUTOPILOT_VERSION on
@@ -40,14 +45,15 @@ import struct
 import threading
 from array import array
 from collections import Counter
-from collections.abc import Callable, Mapping
-from dataclasses import dataclass
+from collections.abc import Callable, Collection, Mapping
+from dataclasses import dataclass, field
 
 import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from replay.sim.autopilot import PARAMS, CommandResult, LandedState, Mode, PointMassAutopilot
 from replay.sim.clock import Clock, LockStepClock
+from replay.sim.commanders import DEFAULT_COMMANDERS, CommanderFilter
 from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint, geodetic_to_ned, ned_to_geodetic
 from replay.sim.udp_link import UdpLink
 
@@ -108,6 +114,8 @@ class VehicleStats:
     commands: COMMAND_LONG / COMMAND_INT received, by command id.
     messages: messages received, by type.
     handler_errors: messages dropped because a field was out of range.
+    foreign_commands: commands and setpoints refused, by sender system id (not a
+        commander, see `replay.sim.commanders`).
     """
 
     setpoints_received: int
@@ -119,6 +127,7 @@ class VehicleStats:
     commands: Mapping[int, int]
     messages: Mapping[str, int]
     handler_errors: int
+    foreign_commands: Mapping[int, int] = field(default_factory=dict)
 
 
 @dataclass(frozen=True)
@@ -160,7 +169,10 @@ class MavlinkVehicle:
         component_id: int = 1,
         origin: GeoPoint = DEFAULT_ORIGIN,
         rates_hz: Mapping[int, float] | None = None,
+        commanders: Collection[int] | None = None,
     ) -> None:
+        """``commanders``: the system ids whose commands and setpoints it obeys besides
+        its own (default: the agent's and the ground station's, `DEFAULT_COMMANDERS`)."""
         self.model = model
         self.link = link
         self.clock = clock
@@ -170,6 +182,8 @@ class MavlinkVehicle:
         self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._mav.robust_parsing = True
         self._lock = threading.Lock()
+        self._commanders = CommanderFilter(
+            (system_id, *(DEFAULT_COMMANDERS if commanders is None else commanders)))
 
         rates = dict(DEFAULT_RATES_HZ)
         rates.update(rates_hz or {})
@@ -223,6 +237,9 @@ class MavlinkVehicle:
             last_sp = self.model.last_setpoint_link_s
             if self.model.check_offboard_loss(link_now) and last_sp is not None:
                 self._max_gap = max(self._max_gap, link_now - last_sp)
+            for text in self._commanders.due_announcements(link_now):
+                self._send(self._mav.statustext_encode(
+                    mavlink.MAV_SEVERITY_WARNING, text.encode("ascii")))
             self._send_due(link_now)
             return self._next_wakeup()
 
@@ -260,6 +277,7 @@ class MavlinkVehicle:
                 commands=dict(self._commands),
                 messages=dict(self._messages),
                 handler_errors=self._handler_errors,
+                foreign_commands=self._commanders.refused,
             )
 
     def snapshot(self) -> VehicleSnapshot:
@@ -288,6 +306,12 @@ class MavlinkVehicle:
         kind = msg.get_type()
         self._messages[kind] += 1
         if kind == "BAD_DATA" or not self._for_me(msg):
+            return
+        if not self._commanders.allows(kind, msg.get_srcSystem()):
+            if kind in ("COMMAND_LONG", "COMMAND_INT"):
+                self._send(self._mav.command_ack_encode(
+                    msg.command, int(CommandResult.DENIED), 0, 0, msg.get_srcSystem(),
+                    msg.get_srcComponent()))
             return
         if kind == "COMMAND_LONG":
             params = (msg.param1, msg.param2, msg.param3, msg.param4,
