@@ -346,6 +346,7 @@ class UavAgent:
             path, self.scenario, source="skein agent", uav_id=self.uav_id,
             max_file_bytes=self.config.recording_max_file_bytes)
         self.recording_path = self._recorder.path  # beside an older one, never over it
+        _log.info("%s: recording to %s", self.uav_id, self.recording_path)
 
     def _record_solve(self, event: SolveEvent, stamp_ns: int) -> None:
         """In the worker thread: the solve's record, logged at the step's Unix time."""

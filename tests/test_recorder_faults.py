@@ -269,3 +269,43 @@ def test_recording_max_file_mb_is_validated() -> None:
         == 2 << 20
     with pytest.raises(AgentConfigError, match=r"^recording_max_file_mb: must be in 1"):
         config_from_dict({**base, "recording_max_file_mb": 0.5})
+
+
+# ---- a live agent on a full disk ---------------------------------------------------------
+
+
+@pytest.mark.integration
+@pytest.mark.slow
+def test_a_live_agent_on_a_full_disk_flies_on_and_says_recording_is_degraded(
+    tmp_path: Path,
+) -> None:
+    from comms.messages import AgentStatus, RecordingState
+    from tests.agent_harness import eventually, flight, run
+
+    with tiny_tmpfs(tmp_path, 2048) as disk:
+        async def body() -> None:
+            async with flight(tmp_path, time_scale=2.0,
+                              recording=disk / "{uav_id}.mcap") as f:
+                def last_status() -> AgentStatus | None:
+                    s = [m for m in f.messages("status") if isinstance(m, AgentStatus)]
+                    return s[-1] if s else None
+
+                await eventually(lambda: (s := last_status()) is not None
+                                 and s.recording is RecordingState.OK, 10.0, "recording ok")
+                filler = _fill(disk)
+                await f.send(f.assignment(1, ["wp1", "wp2"]))
+                await eventually(lambda: (s := last_status()) is not None
+                                 and s.recording is RecordingState.DEGRADED
+                                 and s.recording_write_errors > 0, 30.0, "degraded")
+                await eventually(lambda: "wp1" in f.agent.route.visited, 60.0, "flies on")
+                filler.unlink()
+                await eventually(lambda: (s := last_status()) is not None
+                                 and s.recording is RecordingState.OK, 15.0, "recovered")
+            path = f.agent.recording_path
+            assert path is not None and is_complete(path)
+            solves = list(recorded_solves(path))
+            steps = [s.step for s in solves]
+            assert steps == sorted(steps) and len(steps) == len(set(steps))
+            assert max(steps) - min(steps) + 1 == len(steps)  # not one solve missing
+
+        run(body, timeout_s=150.0)
