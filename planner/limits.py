@@ -29,6 +29,9 @@ MAX_POLYTOPE_ROWS = 64
 MAX_TERRAIN_CELLS = 20_000
 """Cells of a terrain grid (e.g. 200 × 100), inline or from a DEM file (an inline grid is
 also bounded by :data:`MAX_SCALARS`)."""
+MAX_TERRAIN_BOXES = 5_000
+"""Terrain boxes after merging equal cells (the 120 × 100-cell example makes 1,591);
+counted before any box is built."""
 MAX_DEM_BYTES = 4 << 20
 """A DEM file is at most 4 MiB."""
 MAX_POLYGON_SIDES = 64
@@ -48,11 +51,15 @@ def check_count(items: Sized, cap: int, path: str) -> None:
         raise ScenarioError(path, f"at most {cap} entries allowed, got {len(items)}")
 
 
+def _number(x: float) -> str:
+    return str(x) if isinstance(x, int) else f"{x:g}"
+
+
 def check_at_most(value: float, cap: float, path: str) -> None:
     if value > cap:
-        raise ScenarioError(path, f"must be <= {cap:g}, got {value:g}")
+        raise ScenarioError(path, f"must be <= {_number(cap)}, got {_number(value)}")
 
 
 def check_at_least(value: float, floor: float, path: str) -> None:
     if value < floor:
-        raise ScenarioError(path, f"must be >= {floor:g}, got {value:g}")
+        raise ScenarioError(path, f"must be >= {_number(floor)}, got {_number(value)}")

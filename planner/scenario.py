@@ -442,8 +442,12 @@ def _terrain(f: Fields, base_dir: Path | None) -> terrain_mod.TerrainModel:
         origin = f.get("origin", _pair)
         dem = terrain_mod.dem_from_array(np.array(grid_rows, dtype=np.float64), cell, origin)
     f.done()
-    return terrain_mod.build_terrain(dem, clearance=clearance, height_step=step,
-                                     id_prefix="terrain")
+    try:
+        return terrain_mod.build_terrain(dem, clearance=clearance, height_step=step,
+                                         id_prefix="terrain",
+                                         max_boxes=limits.MAX_TERRAIN_BOXES)
+    except terrain_mod.TerrainError as exc:
+        raise ScenarioError(f.path, exc.without_quote.removeprefix("terrain: ")) from None
 
 
 def _dem_path(rel: str, base_dir: Path | None, field_path: str) -> Path:

@@ -202,6 +202,11 @@ def _walk(data: Any) -> Iterator[tuple[str, int, Any]]:
 
 
 def _check_tree(data: Any) -> None:
+    if isinstance(data, dict):
+        for key, cap in _LIST_CAPS.items():
+            items = data.get(key)
+            if isinstance(items, list) and len(items) > cap:
+                raise ScenarioError(key, f"at most {cap} entries allowed")
     scalars = 0
     for path, depth, value in _walk(data):
         if isinstance(value, dict | list):

@@ -344,6 +344,7 @@ def build_terrain(
     height_step: float,
     method: MergeMethod = "greedy",
     id_prefix: str = "terrain",
+    max_boxes: int | None = None,
 ) -> TerrainModel:
     """Conservative boxes for ``dem`` (formulation.md §1).
 
@@ -353,7 +354,8 @@ def build_terrain(
     cell in exactly one box, from ``base_z`` to its top), ``"quadtree"``
     (uniform quadtree blocks) or ``"layered"`` (stacked slabs, one per step,
     each over the rectangles of the region at least that high). Boxes are
-    named ``{id_prefix}-0``, ``{id_prefix}-1``, ...
+    named ``{id_prefix}-0``, ``{id_prefix}-1``, ... More than ``max_boxes`` (when
+    given) is an error, raised before any box is built.
     """
     clearance = _finite_float(clearance, "terrain clearance")
     height_step = _finite_float(height_step, "terrain height_step")
@@ -378,6 +380,9 @@ def build_terrain(
     else:
         merge = _greedy_rectangles if method == "greedy" else _quadtree_rectangles
         rects = [(iy0, ix0, iy1, ix1, 0, lev) for iy0, ix0, iy1, ix1, lev in merge(levels)]
+    if max_boxes is not None and len(rects) > max_boxes:
+        raise TerrainError(f"terrain: {len(rects)} boxes after merging, at most {max_boxes} "
+                           f"allowed (a smoother or coarser grid, or a larger height_step)")
     c = dem.cellsize
     x0, y0 = dem.origin
     boxes = []

@@ -8,7 +8,8 @@ from __future__ import annotations
 
 import copy
 import json
-import os
+import random
+import re
 import subprocess
 import sys
 import time
@@ -86,7 +87,8 @@ ATTACKS: list[tuple[str, str, str, Callable[[Path], None] | None, str]] = [
     ("10,000 waypoints", "wp.yaml", _waypoints(10_000), None,
      "waypoints: at most 500 entries allowed"),
     ("10,000 waypoints, JSON", "wp.json",
-     json.dumps(yaml.safe_load(_waypoints(10_000))), None, "more than 30000 values"),
+     json.dumps(yaml.safe_load(_waypoints(10_000))), None,
+     "waypoints: at most 500 entries allowed"),
     ("400 x 400 DEM", "dem.yaml", HEAD_3D + "terrain: {file: big.asc, clearance: 1}\n",
      lambda tmp: _write_dem(tmp, 400), "terrain.file: big.asc: 400 × 400 cells, at most"),
     ("DEM outside the folder", "passwd.yaml",
@@ -98,7 +100,7 @@ ATTACKS: list[tuple[str, str, str, Callable[[Path], None] | None, str]] = [
     ("absolute DEM path, a device", "zero.yaml",
      HEAD_3D + "terrain: {file: /dev/zero, clearance: 1}\n", None, "not a regular file"),
     ("horizon 100000000", "horizon.yaml", _planning(horizon="100000000"), None,
-     "planning.horizon: must be <= 200, got 1e+08"),
+     "planning.horizon: must be <= 200, got 100000000"),
     ("dt 1e-6", "dt.yaml", _planning(dt="1e-6", budget="1e-6"), None,
      "planning.dt: must be >= 0.01, got 1e-06"),
     ("dt 0.000001", "dt.json",
@@ -111,34 +113,27 @@ ATTACKS: list[tuple[str, str, str, Callable[[Path], None] | None, str]] = [
 ]
 
 
+# Runs the command as its only child and reports that child's peak RSS: measured from
+# pytest directly, a child's ru_maxrss would include the pytest image it was forked from.
+_LAUNCHER = """
+import resource, subprocess, sys
+code = subprocess.call(sys.argv[1:], stdout=subprocess.DEVNULL)
+print(resource.getrusage(resource.RUSAGE_CHILDREN).ru_maxrss, flush=True)
+sys.exit(code)
+"""
+
+
 def _run_cli_measured(args: list[str]) -> tuple[int, str, float, int]:
-    """Exit code, stderr, wall time [s] and peak RSS [bytes] of one CLI run (the child is
-    reaped with ``os.wait4``, which gives its own peak RSS, not the maximum over children)."""
+    """Exit code, stderr, wall time [s] and peak RSS [bytes] of one CLI run."""
     t0 = time.monotonic()
-    with open(os.devnull, "wb") as null:
-        proc = subprocess.Popen([sys.executable, "-m", "agent.cli", *args], cwd=REPO,
-                                stdout=null, stderr=subprocess.PIPE)
-    assert proc.stderr is not None
-    deadline = t0 + TIMEOUT_S
-    err = b""
-    os.set_blocking(proc.stderr.fileno(), False)
-    while True:
-        chunk = proc.stderr.read()
-        if chunk:
-            err += chunk
-        pid, status, usage = os.wait4(proc.pid, os.WNOHANG)
-        if pid == proc.pid:
-            break
-        if time.monotonic() > deadline:
-            proc.kill()
-            os.wait4(proc.pid, 0)
-            raise AssertionError(f"{args} still running after {TIMEOUT_S} s")
-        time.sleep(0.01)
-    os.set_blocking(proc.stderr.fileno(), True)
-    err += proc.stderr.read()
-    proc.stderr.close()
-    proc.returncode = os.waitstatus_to_exitcode(status)  # Popen must not reap it again
-    return proc.returncode, err.decode(), time.monotonic() - t0, usage.ru_maxrss * 1024
+    try:
+        proc = subprocess.run(
+            [sys.executable, "-c", _LAUNCHER, sys.executable, "-m", "agent.cli", *args],
+            cwd=REPO, capture_output=True, text=True, timeout=TIMEOUT_S)
+    except subprocess.TimeoutExpired:
+        raise AssertionError(f"{args} still running after {TIMEOUT_S} s") from None
+    rss_kib = int(proc.stdout.strip().splitlines()[-1])
+    return proc.returncode, proc.stderr, time.monotonic() - t0, rss_kib * 1024
 
 
 # Every attack through `skein assign`; `skein plan` (same loader) repeats a few.
@@ -283,6 +278,19 @@ def test_caps_in_the_dict(path: str, value: Any, message: str) -> None:
     with pytest.raises(ScenarioError) as info:
         scenario_from_dict(data)
     assert str(info.value).startswith(message), str(info.value)
+
+
+def test_terrain_boxes_capped_before_they_are_built(tmp_path: Path) -> None:
+    rng = random.Random(1)
+    rows = "\n".join(" ".join(str(rng.randint(0, 30)) for _ in range(141)) for _ in range(141))
+    (tmp_path / "noise.asc").write_text(
+        "ncols 141\nnrows 141\nxllcorner 0\nyllcorner 0\ncellsize 1\n" + rows + "\n")
+    t0 = time.perf_counter()
+    with pytest.raises(ScenarioError) as info:
+        load_scenario(_scenario_3d(tmp_path, "file: noise.asc"))
+    assert re.match(r"terrain: 1\d{4} boxes after merging, at most 5000 allowed",
+                    str(info.value)), str(info.value)
+    assert time.perf_counter() - t0 < 10.0  # generous; about 0.1 s (no box is built)
 
 
 def test_inline_terrain_cells_capped() -> None:
