@@ -438,7 +438,7 @@ class _Sink:
             while written < len(view):
                 written += os.write(self.fd, view[written:])
         except OSError as exc:
-            self._failed(exc)
+            self.record_failure(exc)
         finally:
             view.release()
             del self._pending[:written]
@@ -448,15 +448,15 @@ class _Sink:
         try:
             os.fsync(self.fd)
         except OSError as exc:
-            self._failed(exc)
+            self.record_failure(exc)
 
     def close(self) -> None:
         try:
             os.close(self.fd)
         except OSError as exc:
-            self._failed(exc)
+            self.record_failure(exc)
 
-    def _failed(self, exc: OSError) -> None:
+    def record_failure(self, exc: OSError) -> None:
         self.errors += 1
         self.last_error = _errno_name(exc)
         self._retry_at = self._clock() + self._retry_s
@@ -938,7 +938,7 @@ class Recorder:
             fd, path = _create(part_path(self._first_path, self._part + 1), IfExists.NEW_NAME)
         except OSError as exc:
             # No next file (yet): count it, keep writing this part, try again later.
-            self._sink._failed(exc)
+            self._sink.record_failure(exc)
             return
         self._writer.finish()
         old = self._sink
