@@ -45,6 +45,7 @@ from comms.messages import (
     ObstacleDiscovered,
     PlannedHorizon,
     PlanStatus,
+    RecordingState,
     UavState,
     WaypointVisited,
 )
@@ -674,7 +675,12 @@ class AgentCore:
         self.counters.states_published += 1
         return state
 
-    def status_message(self, unix_ns: int, dropped_messages: int) -> AgentStatus:
+    def status_message(self, unix_ns: int, dropped_messages: int, *,
+                       recording: RecordingState = RecordingState.OFF,
+                       recording_write_errors: int = 0,
+                       foreign_commands: int = 0) -> AgentStatus:
+        """The status to publish; the last three are the runtime's (the recorder's health
+        and the commands the vehicle refused from other systems)."""
         def capped(x: float | None) -> float | None:
             return None if x is None else min(x, STATUS_FIGURE_CAP_S)
 
@@ -686,7 +692,9 @@ class AgentCore:
             last_solve_s=capped(c.solve_times_s[-1] if c.solve_times_s else None),
             max_solve_s=capped(c.max_solve_s), max_setpoint_gap_s=capped(self.gap.max_gap_s),
             fallback_count=c.fallbacks, consecutive_overruns=c.consecutive_overruns,
-            dropped_message_count=dropped_messages, detail=self.detail[:STATUS_DETAIL_MAX])
+            dropped_message_count=dropped_messages, detail=self.detail[:STATUS_DETAIL_MAX],
+            recording=recording, recording_write_errors=recording_write_errors,
+            foreign_commands=foreign_commands)
 
     def status_line(self) -> str:
         """One line for systemd's status."""

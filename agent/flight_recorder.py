@@ -17,7 +17,7 @@ from collections.abc import Callable, Mapping, Sequence
 from pathlib import Path
 from typing import Protocol
 
-from comms.messages import Message
+from comms.messages import Message, RecordingState
 from planner.mission import SolveEvent
 from planner.scenario import Scenario
 
@@ -32,6 +32,15 @@ class AgentRecorder(Protocol):
 
     @property
     def enabled(self) -> bool: ...
+
+    @property
+    def path(self) -> Path | None:
+        """The file being written (None: no recording)."""
+        ...
+
+    def health(self) -> tuple[RecordingState, int]:
+        """The recording's state and how many writes the disk refused."""
+        ...
 
     def solve(self, event: SolveEvent, stamp_ns: int) -> None: ...
 
@@ -55,6 +64,10 @@ class NullRecorder:
     """Records nothing."""
 
     enabled = False
+    path: Path | None = None
+
+    def health(self) -> tuple[RecordingState, int]:
+        return RecordingState.OFF, 0
 
     def solve(self, event: SolveEvent, stamp_ns: int) -> None:
         pass
@@ -84,12 +97,21 @@ class NullRecorder:
 class GuardedRecorder:
     """A solve log that stops recording (and says so once) at its first failed write."""
 
-    def __init__(self, path: Path, scenario: Scenario, uav_id: str) -> None:
+    def __init__(self, path: Path, scenario: Scenario, uav_id: str,
+                 max_file_bytes: int | None = None) -> None:
         from replay.solve_log import SolveRecorder
 
-        self.path = path
         self._rec: SolveRecorder | None = SolveRecorder.open(
-            path, scenario, source="skein agent", uav_id=uav_id)
+            path, scenario, source="skein agent", uav_id=uav_id,
+            max_file_bytes=max_file_bytes)
+        self.path: Path | None = self._rec.path  # beside an older file, never over it
+
+    def health(self) -> tuple[RecordingState, int]:
+        rec = self._rec
+        if rec is None:
+            return RecordingState.FAILED, 0
+        h = rec.health
+        return (RecordingState.DEGRADED if h.degraded else RecordingState.OK), h.write_errors
 
     @property
     def enabled(self) -> bool:
@@ -144,12 +166,14 @@ class GuardedRecorder:
             self._rec = None
 
 
-def open_recorder(path: Path | None, scenario: Scenario, uav_id: str) -> AgentRecorder:
-    """A recorder writing to ``path`` (its folder made), or the null recorder for None."""
+def open_recorder(path: Path | None, scenario: Scenario, uav_id: str,
+                  max_file_bytes: int | None = None) -> AgentRecorder:
+    """A recorder writing to ``path`` (its folder made; rotated at ``max_file_bytes``),
+    or the null recorder for None."""
     if path is None:
         return NullRecorder()
     path.parent.mkdir(parents=True, exist_ok=True)
-    return GuardedRecorder(path, scenario, uav_id)
+    return GuardedRecorder(path, scenario, uav_id, max_file_bytes)
 
 
 __all__ = ["AgentRecorder", "GuardedRecorder", "NullRecorder", "open_recorder"]

@@ -189,7 +189,11 @@ class UavAgent:
         if self.config.recording is not None:
             self.recording_path = recording_path(self.config.recording, self.uav_id,
                                                  time.time())
-        self.recorder = open_recorder(self.recording_path, self.scenario, self.uav_id)
+        self.recorder = open_recorder(self.recording_path, self.scenario, self.uav_id,
+                                      self.config.recording_max_file_bytes)
+        if self.recorder.path is not None:  # beside an older one, never over it
+            self.recording_path = self.recorder.path
+            _log.info("%s: recording to %s", self.uav_id, self.recording_path)
         self.worker = PlanningWorker(self.scenario, self.uav_id, self.budget_s,
                                      on_solve=self.recorder.solve if self.recorder.enabled
                                      else None)
@@ -481,7 +485,12 @@ class UavAgent:
             await asyncio.sleep(STATUS_PERIOD_S)
 
     def _publish_status(self) -> None:
-        self._publish(self.core.status_message(time.time_ns(), self._dropped()))
+        vehicle = self.vehicle
+        foreign = sum(vehicle.telemetry.foreign_commands.values()) if vehicle else 0
+        recording, write_errors = self.recorder.health()
+        self._publish(self.core.status_message(
+            time.time_ns(), self._dropped(), recording=recording,
+            recording_write_errors=write_errors, foreign_commands=foreign))
         line = self.core.status_line()
         if line != self._last_sd_status:
             self._last_sd_status = line

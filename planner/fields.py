@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import math
 import re
+import reprlib
 from collections.abc import Callable, Mapping
 from typing import Any, TypeVar, cast
 
@@ -36,7 +37,8 @@ class ScenarioError(ValueError):
     def __init__(self, path: str, problem: str) -> None:
         self.path = path
         self.problem = problem
-        super().__init__(f"{path}: {problem}" if path else problem)
+        text = f"{path}: {problem}" if path else problem
+        super().__init__(text if text.isprintable() else _printable(text))
 
 
 class _Required:
@@ -47,16 +49,45 @@ class _Required:
 REQUIRED: Any = _Required()
 
 
+def _printable(text: str) -> str:
+    """``text`` with every unprintable character (a newline, a control) escaped."""
+    return "".join(c if c.isprintable() else repr(c)[1:-1] for c in text)
+
+
+_PLAIN_KEY = re.compile(r"[A-Za-z0-9_<][A-Za-z0-9_.<-]{0,63}(?![\s\S])")
+
+
 def join(path: str, key: str | int) -> str:
+    """The path of ``key`` under ``path``; an odd key (spaces, newlines, long) is quoted."""
     if isinstance(key, int):
         return f"{path}[{key}]"
+    if _PLAIN_KEY.match(key) is None:
+        return f"{path}[{describe(key)}]"
     return f"{path}.{key}" if path else key
 
 
+# A bad value is rendered by a bounded repr: a huge nested value (a YAML alias bomb, a
+# 10,000-entry list) costs no more to describe than a small one.
+_REPR = reprlib.Repr()
+_REPR.maxlevel = 2
+_REPR.maxlist = _REPR.maxtuple = _REPR.maxdict = _REPR.maxset = 4
+_REPR.maxstring = _REPR.maxother = 40
+_REPR.maxlong = 24
+
+NUMBER_LIMIT = 1e9
+"""Largest magnitude of any number in a scenario or configuration (checked before an
+integer is converted to a float, so a 400-digit integer is an error, not an overflow)."""
+
+
 def describe(value: object) -> str:
-    """A short rendering of a bad value for an error message."""
-    text = repr(value)
+    """A short rendering of a bad value for an error message (bounded work and length)."""
+    text = _REPR.repr(value)
     return text if len(text) <= 60 else text[:57] + "..."
+
+
+def _in_range(value: int | float, path: str) -> None:
+    if not -NUMBER_LIMIT <= value <= NUMBER_LIMIT:
+        raise ScenarioError(path, f"must be within ±{NUMBER_LIMIT:g}, got {describe(value)}")
 
 
 def type_name(value: object) -> str:
@@ -79,17 +110,19 @@ def as_float(value: object, path: str) -> float:
     """A finite real number (ints accepted, booleans not)."""
     if isinstance(value, bool) or not isinstance(value, int | float):
         raise ScenarioError(path, f"must be a number, got {type_name(value)}")
-    x = float(value)
-    if not math.isfinite(x):
+    if isinstance(value, float) and not math.isfinite(value):
         raise ScenarioError(path, f"must be finite, got {describe(value)}")
-    return x
+    _in_range(value, path)
+    return float(value)
 
 
 def as_int(value: object, path: str) -> int:
     if isinstance(value, bool) or not isinstance(value, int):
-        if isinstance(value, float) and value.is_integer() and math.isfinite(value):
+        if isinstance(value, float) and math.isfinite(value) and value.is_integer():
+            _in_range(value, path)
             return int(value)
         raise ScenarioError(path, f"must be an integer, got {describe(value)}")
+    _in_range(value, path)
     return value
 
 

@@ -20,7 +20,7 @@ from planner.horizon import PlanStatus
 from replay import environment
 from replay.golden import record_mission
 from replay.reader import RecordedMessage, Recording
-from replay.recorder import RECORDING_METADATA_NAME, Recorder
+from replay.recorder import RECORDING_METADATA_NAME, IfExists, Recorder
 from replay.replayer import Outcome
 from replay.solve_log import TOPIC_COSTMAP, TOPIC_OBSTACLES, TOPIC_SOLVE
 
@@ -57,7 +57,7 @@ def rewrite(src: Path, dst: Path, edit: Callable[[RecordedMessage], dict[str, An
     skip = {RECORDING_METADATA_NAME, *drop_metadata}
     meta = {k: v for k, v in rec.metadata().items() if k not in skip}
     schemas = rec.schemas()
-    with Recorder(dst, metadata=meta, overwrite=True) as out:
+    with Recorder(dst, metadata=meta, if_exists=IfExists.OVERWRITE) as out:
         for topic, name in rec.topics().items():
             out.register(topic, name, schemas[name])
         for m in rec.messages():

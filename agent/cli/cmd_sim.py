@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from replay.sim.commanders import DEFAULT_COMMANDERS
 from replay.sim.fleet import DEFAULT_2D_ALTITUDE_M
 
 HELP = "run simulated point-mass MAVLink vehicles, one per UAV of the scenario"
@@ -22,15 +23,27 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stats", type=Path, default=None, metavar="FILE",
                    help="at exit, also write each vehicle's figures to FILE as JSON "
                         "(replay.sim.stats; skein swarm reads it)")
+    p.add_argument("--commanders", type=int, nargs="+", default=list(DEFAULT_COMMANDERS),
+                   metavar="SYSID",
+                   help="MAVLink system ids whose commands and setpoints the vehicles obey "
+                        "(default: 1, the agent's MAVSDK, and 255, a ground station); others "
+                        "are refused, counted and reported in a STATUSTEXT")
 
 
 def run(args: argparse.Namespace) -> int:
+    from dataclasses import replace
+
+    from planner.fields import ScenarioError
     from planner.scenario import load_scenario
     from replay.sim.fleet import run_vehicles, vehicle_specs
     from replay.sim.stats import report_stats
 
     scenario = load_scenario(args.scenario)
-    specs = vehicle_specs(scenario, args.base_port, args.altitude_2d)
+    if not all(1 <= s <= 255 for s in args.commanders):
+        raise ScenarioError("--commanders", f"system ids must be in 1..255, got "
+                                            f"{args.commanders}")
+    specs = [replace(s, commanders=tuple(args.commanders))
+             for s in vehicle_specs(scenario, args.base_port, args.altitude_2d)]
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)
     report_stats(run_vehicles(specs, args.time_scale), path=args.stats)

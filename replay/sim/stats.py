@@ -7,7 +7,8 @@ place of the printed text).
 
 The file: ``{"format": 1, "vehicles": {UAV id: {"setpoints_received": int,
 "setpoints_refused": int, "setpoints_unsupported": int, "max_offboard_gap_s": float,
-"failsafe_count": int, "handler_errors": int}}}``.
+"failsafe_count": int, "handler_errors": int, "foreign_commands": int}}}``
+(``foreign_commands``: commands and setpoints refused from systems not allowed to command).
 """
 
 from __future__ import annotations
@@ -40,12 +41,15 @@ class SimStats:
     """The largest gap between valid setpoints in offboard [s, wall]; 0 if none."""
     failsafe_count: int
     handler_errors: int
+    foreign_commands: int
+    """Commands and setpoints refused from systems that may not command the vehicle."""
 
     @classmethod
     def of(cls, stats: VehicleStats) -> SimStats:
         return cls(stats.setpoints_received, stats.setpoints_refused,
                    stats.setpoints_unsupported, stats.max_offboard_gap_s,
-                   stats.failsafe_count, stats.handler_errors)
+                   stats.failsafe_count, stats.handler_errors,
+                   sum(stats.foreign_commands.values()))
 
     @classmethod
     def from_json(cls, uav_id: str, doc: Any) -> SimStats:
@@ -65,7 +69,9 @@ class SimStats:
 
     def line(self, uav_id: str) -> str:
         return (f"{uav_id}: {self.setpoints_received} setpoints, largest offboard gap "
-                f"{self.max_offboard_gap_s * 1000:.0f} ms, {self.failsafe_count} failsafes")
+                f"{self.max_offboard_gap_s * 1000:.0f} ms, {self.failsafe_count} failsafes"
+                + (f", {self.foreign_commands} commands refused from other systems"
+                   if self.foreign_commands else ""))
 
 
 def report_stats(stats: Mapping[str, VehicleStats], *, path: Path | None = None,
