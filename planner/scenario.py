@@ -37,6 +37,7 @@ from planner.fields import (
     non_negative,
     positive,
 )
+from planner.geo import GeoError, GeoPoint
 from planner.geometry import GeometryError, Polytope, box, polytope
 from planner.horizon.types import StepOptions, StepSettingError
 from planner.scenario_text import read_document
@@ -186,6 +187,12 @@ class Scenario:
     weights: Weights = field(default_factory=Weights)
     terrain: terrain_mod.TerrainModel | None = None
     source: str = ""
+    origin: GeoPoint | None = None
+    """The geodetic point at the ENU frame's (0, 0, 0) (WGS-84, altitude above mean sea
+    level); None: the scenario is in metres only."""
+    keep_in: Polytope | None = None
+    """The area every UAV must stay inside (a convex polytope ``A p <= b``, horizontal in 3D:
+    its rows have no z component); None: no keep-in."""
 
     @property
     def floor_z(self) -> float | None:
@@ -261,6 +268,7 @@ def scenario_from_dict(
     waypoints = _waypoints(top.raw("waypoints"), dim)
     obstacles = _obstacles(top.raw("obstacles", []), dim)
     terrain_raw = top.raw("terrain", None)
+    origin = _origin(top.sub("origin")) if top.has("origin") else None
     top.done()
 
     if any(not o.known for o in obstacles) and not math.isfinite(sensor_range):
@@ -276,10 +284,24 @@ def scenario_from_dict(
         name=scenario_name, dim=dim, vehicles=vehicles, waypoints=waypoints,
         obstacles=obstacles, safety_margin=margin, min_separation=separation,
         sensor_range=sensor_range, planning=planning, assignment=assignment,
-        weights=weights, terrain=terrain, source=source,
+        weights=weights, terrain=terrain, source=source, origin=origin,
     )
     _check_free_points(scenario)
     return scenario
+
+
+def _origin(f: Fields) -> GeoPoint:
+    """The ``origin`` section: a WGS-84 point, altitude above mean sea level."""
+    lat = f.get("latitude_deg", as_float)
+    lon = f.get("longitude_deg", as_float)
+    alt = f.get("altitude_m", as_float)
+    f.done()
+    try:
+        return GeoPoint(lat, lon, alt)
+    except GeoError as exc:
+        key = {"latitude": "latitude_deg", "longitude": "longitude_deg"}.get(exc.field,
+                                                                             "altitude_m")
+        raise ScenarioError(f.at(key), exc.reason) from None
 
 
 def _planning(f: Fields, dim: int) -> PlanningSettings:
