@@ -29,8 +29,9 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.geometry import EPS
-from planner.horizon.model import KIND_TRAJ, add_motion, obstacle_batch, separation
+from planner.horizon.model import add_motion
 from planner.horizon.reach import big_m_to, reach_boxes, steps_near
+from planner.horizon.separation import SepColumns, SlotBoxes, obstacle_batch, separation
 from planner.horizon.solver import run_highs
 from planner.horizon.sparse import INF, SparseBuilder, full
 from planner.horizon.types import (
@@ -225,15 +226,14 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit: float = 6
 
     obs = route.obstacles
     if len(obs):
-        lo0, hi0 = reach.p_lo[:n], reach.p_hi[:n]
-        lo1, hi1 = reach.p_lo[1:], reach.p_hi[1:]
-        batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, np.full(n, KIND_TRAJ),
-                               np.arange(n), o.prune, np.ones(len(obs), dtype=bool))
-        if bool(np.any(batch["rec"])):
+        boxes = SlotBoxes.of_segments(reach, n)
+        batch = obstacle_batch(obs, p0, boxes, o.prune, np.ones(len(obs), dtype=bool))
+        if bool(np.any(batch.rec)):
             return failed("infeasible")
-        _, reason = separation(B, [batch], lo0, hi0, lo1, hi1, P, p0,
-                               full((d,), -1, np.int64), np.zeros(2), n, o.numeric_margin,
-                               o.prune, o.recovery_weight, d)
+        _, reason = separation(B, [batch], boxes,
+                               SepColumns(P=P, X=full((d,), -1, np.int64), p0=p0),
+                               margin=o.numeric_margin, prune=o.prune,
+                               recovery_weight=o.recovery_weight)
         if reason:
             return failed("infeasible")
     milp = B.assemble()

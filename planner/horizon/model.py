@@ -47,7 +47,7 @@ Objective (eq. 21 made consistent, in seconds of remaining mission):
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 
 import numpy as np
 from numpy.typing import NDArray
@@ -57,32 +57,49 @@ from planner.horizon.floors import terrain_floors
 from planner.horizon.limits import directions, inscribed_factor, polygon_rows
 from planner.horizon.prune import (
     boxes_overlap,
-    expand_faces,
     inside_depth,
     nearest_candidates,
     pieces_clear,
     prune_candidates,
-    silhouette_planes,
 )
 from planner.horizon.reach import (
     ReachBoxes,
     big_m_to,
     box_max_dot,
-    box_min_dot,
     reach_boxes,
     steps_near,
     tube_boxes,
 )
 from planner.horizon.reference import Reference, shifted_plan
+from planner.horizon.separation import (
+    KIND_LOS,
+    KIND_TRAJ,
+    KIND_UAV,
+    FaceBatch,
+    SepColumns,
+    SepTable,
+    SlotBoxes,
+    first_segment_silhouettes,
+    obstacle_batch,
+    separation,
+    uav_batches,
+)
 from planner.horizon.sparse import INF, Assembled, SparseBuilder, full
-from planner.horizon.types import CostMapData, MilpSize, ObstacleSet, StepInput, VehicleLimits
+from planner.horizon.types import (
+    CostMapData,
+    MilpSize,
+    ObstacleSet,
+    StepInput,
+    StepOptions,
+    VehicleLimits,
+)
+
+__all__ = ["KIND_LOS", "KIND_TRAJ", "KIND_UAV", "Decoded", "SepTable", "StepModel",
+           "add_motion", "build_step_model", "decode", "step_mode", "unpruned_size"]
 
 FloatArray = NDArray[np.float64]
 IntArray = NDArray[np.int64]
-
-KIND_TRAJ = 0
-KIND_LOS = 1
-KIND_UAV = 2
+BoolArray = NDArray[np.bool_]
 
 CANDIDATES_3D = 8
 """In 3D, cost-point candidates kept (the least lower bounds, see
@@ -91,31 +108,7 @@ Each candidate widens the box of the terminal line of sight, and over terrain a
 map's points span every terrain box: all of them made the MILP too big to solve."""
 
 
-@dataclass
-class SepTable:
-    """All separation constraints of a model, flattened.
-
-    Pairs are (segment or piece, item); faces are the usable faces of each pair.
-    """
-
-    kind: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    slot: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    item: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    sigma: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    f_pair: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    f_local: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    f_col: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
-    """β column of the face, -1 for the only usable face of its pair (no binary)."""
-    f_a: FloatArray = field(default_factory=lambda: np.zeros((0, 2)))
-    f_b0: FloatArray = field(default_factory=lambda: np.zeros(0))
-    f_b1: FloatArray = field(default_factory=lambda: np.zeros(0))
-
-    @property
-    def n_pairs(self) -> int:
-        return int(self.kind.shape[0])
-
-
-@dataclass
+@dataclass(kw_only=True)
 class StepModel:
     """A built step MILP and the maps needed to decode its solution."""
 
@@ -161,13 +154,16 @@ def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes,
     d = inp.dim
     n = inp.options.horizon
     e = np.zeros(0, dtype=np.int64)
+    none = -np.ones((n + 1, d), dtype=np.int64)
     return StepModel(
-        None, reason, "single", d, n, inp.options.dt, inp.position, inp.velocity,
-        inp.goals[0].position, reach, -np.ones((n + 1, d), dtype=np.int64),
-        -np.ones((n + 1, d), dtype=np.int64), -np.ones((n, d), dtype=np.int64),
-        -np.ones((n, d), dtype=np.int64), -1, -np.ones(n + 1, dtype=np.int64), e, e, e,
-        np.zeros((0, d)), np.zeros(0), SepTable(f_a=np.zeros((0, d))), e, MilpSize(),
-        unpruned_size(inp), inp.options.line_of_sight_tests, z_floor=z_floor,
+        milp=None, infeasible=reason, mode="single", dim=d, horizon=n, dt=inp.options.dt,
+        p0=inp.position, v0=inp.velocity, w1=inp.goals[0].position, reach=reach, P=none,
+        V=none.copy(), Acc=-np.ones((n, d), dtype=np.int64),
+        S=-np.ones((n, d), dtype=np.int64), L=-1, g=-np.ones(n + 1, dtype=np.int64),
+        lam_col=e, lam_map=e, lam_point=e, lam_x=np.zeros((0, d)), lam_c=np.zeros(0),
+        sep=SepTable(f_a=np.zeros((0, d))), sigma_cols=e, size=MilpSize(),
+        size_unpruned=unpruned_size(inp), los_tests=inp.options.line_of_sight_tests,
+        z_floor=z_floor,
     )
 
 
@@ -177,115 +173,225 @@ def step_mode(inp: StepInput) -> str:
     return "switch" if len(inp.goals) == 2 else "single"
 
 
+@dataclass(frozen=True)
+class _Step:
+    """What every section of the build reads: the input, its mode and search boxes."""
+
+    inp: StepInput
+    mode: str
+    eps_goal: float
+    """The planning tolerance of the goals' ε-boxes."""
+    reach: ReachBoxes
+    """Search box of every sample (reachable, cut to the tube, terrain-floored)."""
+    ref: Reference | None
+    floored: BoolArray
+    """(N,): segments kept above a terrain floor in place of their terrain pairs."""
+    floor_rec: bool
+    """The vehicle starts below the 3D floor (the floor becomes a soft row)."""
+
+    @property
+    def o(self) -> StepOptions:
+        return self.inp.options
+
+    @property
+    def n(self) -> int:
+        return self.inp.options.horizon
+
+    @property
+    def d(self) -> int:
+        return self.inp.dim
+
+    @property
+    def w1(self) -> FloatArray:
+        return self.inp.goals[0].position
+
+
+@dataclass(frozen=True)
+class _CostPoints:
+    """The λ candidates (eqs. 14-16) and the ``x_opt``, ``c_opt`` columns."""
+
+    col: IntArray
+    map: IntArray
+    point: IntArray
+    x: FloatArray
+    c: FloatArray
+    X: IntArray
+    C: int
+    x_lo: FloatArray
+    """Box of ``x_opt`` (with w1 for a final waypoint that may be reached)."""
+    x_hi: FloatArray
+
+
 def build_step_model(inp: StepInput, reference: Reference | None = None) -> StepModel:
     """The MILP of one receding-horizon step (see the module docstring).
 
     ``reference``: ``shifted_plan(inp)`` when the caller has it already (it is worked
-    out here otherwise).
+    out here otherwise). Sections in the order their columns and rows are added.
     """
+    st = _search_boxes(inp, reference)
+    if isinstance(st, StepModel):
+        return st
+    B = SparseBuilder()
+    P, V, Acc, S = add_motion(B, inp.position, inp.velocity, inp.limits, st.reach, st.n,
+                              st.o.dt, st.o.speed_sides, st.o.accel_sides, st.o.smoothing)
+    L = _add_line_column_and_altitude(B, st, P)
+    sigma_cols = _add_floor_recovery(B, st, P)
+    g = _add_goal_reach(B, st, P, V)
+    if st.mode == "switch" and (g >= 0).any():
+        _add_second_arrival(B, P, g, inp.goals[1].position, st.reach, st.eps_goal, st.o.dt,
+                            st.o.prune)
+    cp = _add_cost_points(B, st, g)
+    _add_terminal_line(B, st, L, P, g, cp)
+    sep, reason = _add_separation(B, st, P, cp)
+    z_floor = _sample_floors(st.reach, st.floored)
+    if reason:
+        return _infeasible(inp, reason, st.reach, z_floor)
+    if sep.sigma.size:
+        sigma_cols.append(sep.sigma[sep.sigma >= 0])
+    milp = B.assemble()
+    return StepModel(
+        milp=milp, infeasible="", mode=st.mode, dim=st.d, horizon=st.n, dt=st.o.dt,
+        p0=inp.position, v0=inp.velocity, w1=st.w1, reach=st.reach, P=P, V=V, Acc=Acc, S=S,
+        L=L, g=g, lam_col=cp.col, lam_map=cp.map, lam_point=cp.point, lam_x=cp.x,
+        lam_c=cp.c, sep=sep,
+        sigma_cols=np.concatenate(sigma_cols) if sigma_cols else np.zeros(0, dtype=np.int64),
+        size=MilpSize(milp.n_cols, int(milp.integer.sum()), milp.n_rows,
+                      int(milp.matrix.nnz)),
+        size_unpruned=unpruned_size(inp), los_tests=st.o.line_of_sight_tests,
+        reach_accel=inp.limits.a_max, z_floor=z_floor,
+    )
+
+
+def _search_boxes(inp: StepInput, reference: Reference | None) -> _Step | StepModel:
+    """The search box of every sample: reachable from ``(p_0, v_0)`` (above the floor
+    unless starting below it), cut to the tube around the shifted previous plan, and
+    with terrain floors past the exact segments. An infeasible model when empty."""
     o = inp.options
     n = o.horizon
-    h = o.dt
     d = inp.dim
-    n_test = o.line_of_sight_tests
     lim = inp.limits
-    p0 = inp.position
-    v0 = inp.velocity
-    prune = o.prune
-    delta = o.numeric_margin
-    mode = step_mode(inp)
-    w1 = inp.goals[0].position
-    eps_goal = o.planning_tolerance(inp.limits.a_max)
-
+    eps_goal = o.planning_tolerance(lim.a_max)
     floor = inp.floor_z if d == 3 else None
-    floor_rec = floor is not None and p0[2] < floor - EPS
-    reach = reach_boxes(p0, v0, lim, h, n, None if floor_rec else floor)
+    floor_rec = floor is not None and inp.position[2] < floor - EPS
+    reach = reach_boxes(inp.position, inp.velocity, lim, o.dt, n, None if floor_rec else floor)
     if reach.empty:
         return _infeasible(inp, "the initial velocity cannot be brought within the limits",
                            reach)
     # The shifted previous plan centres the search tube and, in 3D, adds a cost point the
     # warm start can aim at.
     ref = None
-    if (o.search_tube is not None or d == 3) and prune:
+    if (o.search_tube is not None or d == 3) and o.prune:
         ref = reference if reference is not None else shifted_plan(inp)
     if ref is not None and o.search_tube is not None:
-        reach = tube_boxes(reach, ref.positions, o.search_tube, lim.a_max, h)
+        reach = tube_boxes(reach, ref.positions, o.search_tube, lim.a_max, o.dt)
     floored = np.zeros(n, dtype=bool)
-    if d == 3 and prune and o.terrain_exact_segments is not None:
+    if d == 3 and o.prune and o.terrain_exact_segments is not None:
         reach, floored = terrain_floors(reach, inp.obstacles, o.terrain_exact_segments,
-                                        w1, eps_goal, delta)
+                                        inp.goals[0].position, eps_goal, o.numeric_margin)
+    return _Step(inp=inp, mode=step_mode(inp), eps_goal=eps_goal, reach=reach, ref=ref,
+                 floored=floored, floor_rec=floor_rec)
 
-    B = SparseBuilder()
-    P, V, Acc, S = add_motion(B, p0, v0, lim, reach, n, h, o.speed_sides, o.accel_sides,
-                              o.smoothing)
-    L = int(B.add_cols(1, 0.0, INF, cost=1.0 / lim.v_max)[0])
-    if d == 3 and o.altitude_weight > 0.0:
+
+def _add_line_column_and_altitude(B: SparseBuilder, st: _Step, P: IntArray) -> int:
+    """The ``l_line`` column (cost ``1/v_max``) and the altitude term ``α Σ (z_k - z_ref)``."""
+    o = st.o
+    n = st.n
+    L = int(B.add_cols(1, 0.0, INF, cost=1.0 / st.inp.limits.v_max)[0])
+    if st.d == 3 and o.altitude_weight > 0.0:
         B.add_cost(P[1:, 2], np.full(n, o.altitude_weight))
         B.offset -= o.altitude_weight * n * o.altitude_reference
+    return L
 
-    # ---- floor recovery (the floor itself is a column bound)
-    sigma_cols: list[IntArray] = []
-    if floor_rec and floor is not None:
-        sf = B.add_cols(n, 0.0, INF, cost=o.recovery_weight)
-        sigma_cols.append(sf)
-        B.add_rows(np.column_stack([P[1:, 2], sf]), np.array([1.0, 1.0]), floor, INF)
 
-    # ---- goal reach binaries g_k, eqs. 19-20
+def _add_floor_recovery(B: SparseBuilder, st: _Step, P: IntArray) -> list[IntArray]:
+    """Below the floor at ``p_0``: ``z_k + σ_k >= floor`` with penalised slacks (the
+    floor is a column bound otherwise)."""
+    floor = st.inp.floor_z
+    if not st.floor_rec or floor is None:
+        return []
+    sf = B.add_cols(st.n, 0.0, INF, cost=st.o.recovery_weight)
+    B.add_rows(np.column_stack([P[1:, 2], sf]), np.array([1.0, 1.0]), floor, INF)
+    return [sf]
+
+
+def _add_goal_reach(B: SparseBuilder, st: _Step, P: IntArray, V: IntArray) -> IntArray:
+    """Binaries ``g_k`` (w1 reached at step ``k``, eqs. 19-20), their cost, and the
+    strengthened reach rows; returns the (N+1,) column of each ``g_k`` (-1: none)."""
+    inp = st.inp
+    lim = inp.limits
+    n, h, d, w1 = st.n, st.o.dt, st.d, st.w1
+    reach = st.reach
     g = -np.ones(n + 1, dtype=np.int64)
-    if mode != "single":
-        ks = np.arange(1, n + 1)
-        ok = steps_near(reach, w1, eps_goal)[1:]
-        if not prune:
-            ok[:] = True
-        kk = ks[ok]
-        if mode == "switch":
-            gcost = np.full(kk.size, -inp.route_distance / lim.v_max)
-            B.offset += inp.route_distance / lim.v_max
-        else:
-            brake = lim.v_max / (2.0 * lim.a_max)
-            gcost = kk * h - n * h - brake
-            B.offset += n * h + brake
-        g[kk] = B.add_cols(kk.size, 0.0, 1.0, cost=gcost, integer=True)
+    if st.mode == "single":
+        return g
+    ks = np.arange(1, n + 1)
+    ok = steps_near(reach, w1, st.eps_goal)[1:]
+    if not st.o.prune:
+        ok[:] = True
+    kk = ks[ok]
+    if st.mode == "switch":
+        gcost = np.full(kk.size, -inp.route_distance / lim.v_max)
+        B.offset += inp.route_distance / lim.v_max
+    else:
+        brake = lim.v_max / (2.0 * lim.a_max)
+        gcost = kk * h - n * h - brake
+        B.offset += n * h + brake
+    g[kk] = B.add_cols(kk.size, 0.0, 1.0, cost=gcost, integer=True)
     g_cols = g[g >= 0]
     n_g = g_cols.size
-    if n_g:
-        # Reach rows, strengthened: if w1 is reached at step k, then at every step j the
-        # vehicle is within min(|j - k| Δt v_max, M_j) of the ε-box (for a final w1 it
-        # stays inside once there). With g_k = 1 at j = k this is eqs. 19-20; for
-        # fractional g it keeps the LP from "reaching" w1 without going near it.
-        M = big_m_to(reach, w1, eps_goal)
-        k_of = np.flatnonzero(g >= 0)
-        j = np.arange(1, n + 1)
-        jr = np.repeat(j, d)
-        ir = np.tile(np.arange(d), j.size)
-        m = M[jr, ir]
-        gap = np.abs(jr[:, None] - k_of[None, :]) * h * lim.v_max
-        if mode == "final":
-            gap = np.where(k_of[None, :] <= jr[:, None], 0.0, gap)
-        coef = m[:, None] - np.minimum(gap, m[:, None])  # RHS = ε + m - Σ g_k coef_k
-        c = np.column_stack([P[jr, ir], full((jr.size, n_g), g_cols, np.int64)])
-        vals = np.column_stack([np.ones_like(m), coef])
-        B.add_rows(c, vals, -INF, w1[ir] + eps_goal + m)
-        vals = np.column_stack([-np.ones_like(m), coef])
-        B.add_rows(c, vals, -INF, -w1[ir] + eps_goal + m)
-        if mode == "final":
-            vbar = np.maximum(np.abs(reach.v_lo[n]), np.abs(reach.v_hi[n]))
-            c = np.column_stack([V[n], full((d, n_g), g_cols, np.int64)])
-            vals = np.column_stack([np.ones(d), np.repeat(vbar[:, None], n_g, axis=1)])
-            B.add_rows(c, vals, -INF, vbar)
-            vals[:, 0] = -1.0
-            B.add_rows(c, vals, -INF, vbar)
+    if not n_g:
+        return g
+    # Reach rows, strengthened: if w1 is reached at step k, then at every step j the
+    # vehicle is within min(|j - k| Δt v_max, M_j) of the ε-box (for a final w1 it
+    # stays inside once there). With g_k = 1 at j = k this is eqs. 19-20; for
+    # fractional g it keeps the LP from "reaching" w1 without going near it.
+    M = big_m_to(reach, w1, st.eps_goal)
+    k_of = np.flatnonzero(g >= 0)
+    j = np.arange(1, n + 1)
+    jr = np.repeat(j, d)
+    ir = np.tile(np.arange(d), j.size)
+    m = M[jr, ir]
+    gap = np.abs(jr[:, None] - k_of[None, :]) * h * lim.v_max
+    if st.mode == "final":
+        gap = np.where(k_of[None, :] <= jr[:, None], 0.0, gap)
+    coef = m[:, None] - np.minimum(gap, m[:, None])  # RHS = ε + m - Σ g_k coef_k
+    c = np.column_stack([P[jr, ir], full((jr.size, n_g), g_cols, np.int64)])
+    vals = np.column_stack([np.ones_like(m), coef])
+    B.add_rows(c, vals, -INF, w1[ir] + st.eps_goal + m)
+    vals = np.column_stack([-np.ones_like(m), coef])
+    B.add_rows(c, vals, -INF, -w1[ir] + st.eps_goal + m)
+    if st.mode == "final":  # at rest at N once there
+        vbar = np.maximum(np.abs(reach.v_lo[n]), np.abs(reach.v_hi[n]))
+        c = np.column_stack([V[n], full((d, n_g), g_cols, np.int64)])
+        vals = np.column_stack([np.ones(d), np.repeat(vbar[:, None], n_g, axis=1)])
+        B.add_rows(c, vals, -INF, vbar)
+        vals[:, 0] = -1.0
+        B.add_rows(c, vals, -INF, vbar)
+    return g
 
-    if mode == "switch" and n_g:
-        _add_second_arrival(B, P, g, inp.goals[1].position, reach, eps_goal, h, prune)
 
-    # ---- cost-point candidates, eqs. 14-16 (pruned, see planner.horizon.prune)
+def _los_items(inp: StepInput) -> BoolArray:
+    """Obstacles the terminal line of sight is tested against (terrain optional)."""
     obs = inp.obstacles
+    return np.ones(len(obs), dtype=bool) if inp.options.line_of_sight_terrain else ~obs.ground
+
+
+def _add_cost_points(B: SparseBuilder, st: _Step, g: IntArray) -> _CostPoints:
+    """Cost-point binaries ``λ`` (eqs. 14-16, candidates pruned, see
+    :mod:`planner.horizon.prune`), ``Σλ`` tied to the goal switch, and the columns
+    ``x_opt = Σ λ_i x_i`` (``+ Σ g w1`` for a final waypoint: once there, aim at w1
+    itself) and ``c_opt = Σ λ_i c_i``, so later rows reference ``d + 1`` columns, not
+    every ``λ``."""
+    inp = st.inp
+    o = st.o
+    n, d, w1, reach = st.n, st.d, st.w1, st.reach
+    obs = inp.obstacles
+    mode = st.mode
     maps = [inp.goals[0].cost_map] if mode != "switch" else [g_.cost_map for g_ in inp.goals]
     all_pts = [m_.points[np.isfinite(m_.costs)] for m_ in maps] + [w1[None, :]]
     big_lo = np.minimum(reach.p_lo[n], np.min(np.vstack(all_pts), axis=0))
     big_hi = np.maximum(reach.p_hi[n], np.max(np.vstack(all_pts), axis=0))
-    los_obstacle = np.ones(len(obs), dtype=bool) if o.line_of_sight_terrain else ~obs.ground
+    los_obstacle = _los_items(inp)
     if len(obs):
         pre_los = np.flatnonzero(boxes_overlap(big_lo[None], big_hi[None], obs.lo, obs.hi)[0]
                                  & los_obstacle)
@@ -293,10 +399,10 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
         pre_los = np.zeros(0, dtype=np.int64)
     lam_map_l, lam_pt_l, lam_x_l, lam_c_l = [], [], [], []
     for mi, cm in enumerate(maps):
-        if prune and d == 3:
+        if o.prune and d == 3:
             kept = _candidates_3d(inp, mi, reach, obs, pre_los,
-                                  None if ref is None else ref.positions[n])
-        elif prune:
+                                  None if st.ref is None else st.ref.positions[n])
+        elif o.prune:
             kept = prune_candidates(cm.points, cm.costs, reach.p_lo[n], reach.p_hi[n], obs,
                                     pre_los)
         else:
@@ -311,30 +417,27 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
             lam_c_l.append(np.zeros(1))
         lam_map_l.append(np.full(lam_pt_l[-1].size, mi))
     lam_map = np.concatenate(lam_map_l)
-    lam_point = np.concatenate(lam_pt_l)
     lam_x = np.vstack(lam_x_l)
     lam_c = np.concatenate(lam_c_l)
     n_lam = lam_c.size
     lam_col = B.add_cols(n_lam, 0.0, 1.0, integer=True)
-    ones_g = np.ones(n_g)
+    g_cols = g[g >= 0]
+    n_g = g_cols.size
     if mode == "switch":
         m1 = lam_map == 0
         B.add_rows(np.concatenate([lam_col[m1], g_cols])[None, :], 1.0, 1.0, 1.0)
         B.add_rows(np.concatenate([lam_col[~m1], g_cols])[None, :],
-                   np.concatenate([np.ones((~m1).sum()), -ones_g])[None, :], 0.0, 0.0)
+                   np.concatenate([np.ones((~m1).sum()), -np.ones(n_g)])[None, :], 0.0, 0.0)
     else:
         B.add_rows(np.concatenate([lam_col, g_cols])[None, :], 1.0, 1.0, 1.0)
-    # x_opt = Σ λ_i x_i (+ Σ g w1 for a final waypoint: once there, aim at w1 itself)
     final_g = mode == "final" and n_g > 0
     x_lo = np.min(lam_x, axis=0)
     x_hi = np.max(lam_x, axis=0)
     if final_g:
         x_lo = np.minimum(x_lo, w1)
         x_hi = np.maximum(x_hi, w1)
-
-    # x_opt and c_opt as columns, so the rows below reference d + 1 columns, not every λ
     X = B.add_cols(d, x_lo, x_hi)
-    C = int(B.add_cols(1, 0.0, float(lam_c.max()), cost=1.0 / lim.v_max)[0])
+    C = int(B.add_cols(1, 0.0, float(lam_c.max()), cost=1.0 / inp.limits.v_max)[0])
     cols = np.column_stack([X, full((d, n_lam), lam_col, np.int64),
                             full((d, n_g), g_cols, np.int64) if final_g
                             else np.zeros((d, 0), dtype=np.int64)])
@@ -344,87 +447,58 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
     B.add_rows(cols, vals, 0.0, 0.0)
     B.add_rows(np.concatenate([[C], lam_col])[None, :],
                np.concatenate([[1.0], -lam_c])[None, :], 0.0, 0.0)
+    return _CostPoints(col=lam_col, map=lam_map, point=np.concatenate(lam_pt_l), x=lam_x,
+                       c=lam_c, X=X, C=C, x_lo=x_lo, x_hi=x_hi)
 
-    # ---- l_line >= u_m . (x_opt - p_N), eq. 17 and §4.5.3
-    Ul = directions(d, o.speed_sides)
-    m_line = float(np.linalg.norm(np.maximum(x_hi, reach.p_hi[n])
-                                  - np.minimum(x_lo, reach.p_lo[n])))
+
+def _add_terminal_line(B: SparseBuilder, st: _Step, L: int, P: IntArray, g: IntArray,
+                       cp: _CostPoints) -> None:
+    """``l_line >= u_m . (x_opt - p_N)`` (eq. 17 and §4.5.3; released once a final w1 is
+    reached), then the goal bounds of :func:`_add_goal_bounds`."""
+    n, d = st.n, st.d
+    g_cols = g[g >= 0]
+    n_g = g_cols.size
+    final_g = st.mode == "final" and n_g > 0
+    Ul = directions(d, st.o.speed_sides)
+    m_line = float(np.linalg.norm(np.maximum(cp.x_hi, st.reach.p_hi[n])
+                                  - np.minimum(cp.x_lo, st.reach.p_lo[n])))
     nl = Ul.shape[0]
     cols = np.column_stack([np.full(nl, L), full((nl, d), P[n], np.int64),
-                            full((nl, d), X, np.int64),
+                            full((nl, d), cp.X, np.int64),
                             full((nl, n_g), g_cols, np.int64) if final_g
                             else np.zeros((nl, 0), dtype=np.int64)])
     vals = np.column_stack([np.ones(nl), Ul, -Ul,
                             np.full((nl, n_g), m_line) if final_g else np.zeros((nl, 0))])
     B.add_rows(cols, vals, 0.0, INF)
-    _add_goal_bounds(B, mode, Ul, L, C, P[n], g, inp, reach)
+    _add_goal_bounds(B, st.mode, Ul, L, cp.C, P[n], g, st.inp, st.reach)
 
-    # ---- separation: obstacles on segments and line-of-sight pieces, other UAVs
-    s_grid = np.arange(n_test + 1) / n_test
-    e_lo = (1.0 - s_grid)[:, None] * reach.p_lo[n] + s_grid[:, None] * x_lo
-    e_hi = (1.0 - s_grid)[:, None] * reach.p_hi[n] + s_grid[:, None] * x_hi
-    lo0 = np.vstack([reach.p_lo[:n], e_lo[:n_test]])
-    hi0 = np.vstack([reach.p_hi[:n], e_hi[:n_test]])
-    lo1 = np.vstack([reach.p_lo[1:], e_lo[1:]])
-    hi1 = np.vstack([reach.p_hi[1:], e_hi[1:]])
-    slot_kind = np.concatenate([np.full(n, KIND_TRAJ), np.full(n_test, KIND_LOS)])
-    slot_idx = np.concatenate([np.arange(n), np.arange(n_test)])
 
-    batches: list[dict[str, NDArray]] = []
+def _add_separation(B: SparseBuilder, st: _Step, P: IntArray, cp: _CostPoints
+                    ) -> tuple[SepTable, str]:
+    """Obstacles on segments and line-of-sight pieces, other UAVs
+    (:mod:`planner.horizon.separation`)."""
+    inp = st.inp
+    o = st.o
+    n = st.n
+    obs = inp.obstacles
+    boxes = SlotBoxes.of_plan(st.reach, n, o.line_of_sight_tests, cp.x_lo, cp.x_hi)
+    batches: list[FaceBatch] = []
     if len(obs):
         skip = None
-        if floored.any():  # a floored segment needs no terrain pairs
-            skip = np.zeros((slot_kind.size, len(obs)), dtype=bool)
-            skip[:n] = floored[:, None] & obs.ground[None, :]
-        batch = obstacle_batch(obs, p0, lo0, hi0, lo1, hi1, slot_kind, slot_idx, prune,
-                               los_obstacle, skip)
+        if st.floored.any():  # a floored segment needs no terrain pairs
+            skip = np.zeros((boxes.kind.size, len(obs)), dtype=bool)
+            skip[:n] = st.floored[:, None] & obs.ground[None, :]
+        batch = obstacle_batch(obs, inp.position, boxes, o.prune, _los_items(inp), skip)
         batches.append(batch)
-        extra = first_segment_silhouettes(obs, p0, batch) if o.first_segment_tangents else None
+        extra = (first_segment_silhouettes(obs, inp.position, batch)
+                 if o.first_segment_tangents else None)
         if extra is not None:
             batches.append(extra)
     if inp.d_sep > 0.0:
-        eye = np.vstack([np.eye(d), -np.eye(d)])
-        for j_other, other in enumerate(inp.others):
-            q = other.positions
-            n_seg = min(n, q.shape[0] - 1)
-            if n_seg <= 0:
-                continue
-            ks = np.arange(n_seg)
-            o_lo = np.minimum(q[ks], q[ks + 1]) - inp.d_sep
-            o_hi = np.maximum(q[ks], q[ks + 1]) + inp.d_sep
-            if prune:
-                near = np.all((np.minimum(lo0[ks], lo1[ks]) < o_hi - EPS)
-                              & (np.maximum(hi0[ks], hi1[ks]) > o_lo + EPS), axis=1)
-                ks = ks[near]
-            if ks.size == 0:
-                continue
-            rec = bool(np.max(np.abs(p0 - q[0])) < inp.d_sep - EPS)
-            nf = 2 * d
-            owner = np.repeat(np.arange(ks.size), nf)
-            kf = ks[owner]
-            a = np.tile(eye, (ks.size, 1))
-            batches.append(dict(
-                kind=np.full(ks.size, KIND_UAV), slot=ks, sslot=ks, item=np.full(ks.size, j_other),
-                rec=np.full(ks.size, rec) & (ks >= 0), owner=owner,
-                local=np.tile(np.arange(nf), ks.size),
-                a=a, b0=np.einsum("ij,ij->i", a, q[kf]) + inp.d_sep,
-                b1=np.einsum("ij,ij->i", a, q[kf + 1]) + inp.d_sep,
-            ))
-
-    sep, reason = separation(B, batches, lo0, hi0, lo1, hi1, P, p0, X, s_grid, n, delta,
-                              prune, o.recovery_weight, d)
-    if reason:
-        return _infeasible(inp, reason, reach, _sample_floors(reach, floored))
-    if sep.sigma.size:
-        sigma_cols.append(sep.sigma[sep.sigma >= 0])
-    milp = B.assemble()
-    size = MilpSize(milp.n_cols, int(milp.integer.sum()), milp.n_rows, int(milp.matrix.nnz))
-    return StepModel(
-        milp, "", mode, d, n, h, p0, v0, w1, reach, P, V, Acc, S, L, g, lam_col, lam_map,
-        lam_point, lam_x, lam_c, sep,
-        np.concatenate(sigma_cols) if sigma_cols else np.zeros(0, dtype=np.int64),
-        size, unpruned_size(inp), n_test, lim.a_max, _sample_floors(reach, floored),
-    )
+        batches += uav_batches(inp.others, inp.d_sep, inp.position, boxes, n, o.prune)
+    return separation(B, batches, boxes, SepColumns(P=P, X=cp.X, p0=inp.position),
+                      margin=o.numeric_margin, prune=o.prune,
+                      recovery_weight=o.recovery_weight)
 
 
 def _sample_floors(reach: ReachBoxes, floored: NDArray[np.bool_]) -> FloatArray | None:
@@ -521,64 +595,6 @@ def add_motion(
     return P, V, Acc, S
 
 
-def obstacle_batch(
-    obs: ObstacleSet, p0: FloatArray, lo0: FloatArray, hi0: FloatArray, lo1: FloatArray,
-    hi1: FloatArray, slot_kind: IntArray, slot_idx: IntArray, prune: bool,
-    los_obstacle: NDArray[np.bool_], skip: NDArray[np.bool_] | None = None,
-) -> dict[str, NDArray]:
-    """(slot, obstacle) pairs whose slot box meets the obstacle's box, with their faces.
-
-    Line-of-sight slots only pair with the obstacles of ``los_obstacle``; ``skip``
-    ``(slots, obstacles)`` leaves out pairs kept clear otherwise (terrain floors).
-    """
-    if prune:
-        hit = boxes_overlap(np.minimum(lo0, lo1), np.maximum(hi0, hi1), obs.lo, obs.hi)
-    else:
-        hit = np.ones((lo0.shape[0], len(obs)), dtype=bool)
-    hit &= (slot_kind != KIND_LOS)[:, None] | los_obstacle[None, :]
-    if skip is not None:
-        hit &= ~skip
-    rec_obs = inside_depth(obs, p0) > EPS
-    ps, po = np.nonzero(hit)
-    owner, face, local = expand_faces(obs, po)
-    return dict(
-        kind=slot_kind[ps], slot=slot_idx[ps], sslot=ps, item=po,
-        rec=rec_obs[po] & (slot_kind[ps] == KIND_TRAJ), owner=owner, local=local,
-        a=obs.A[face], b0=obs.b[face], b1=obs.b[face],
-    )
-
-
-def first_segment_silhouettes(obs: ObstacleSet, p0: FloatArray, batch: dict[str, NDArray]
-                              ) -> dict[str, NDArray] | None:
-    """Extra faces for segment 0: the planes through ``p0`` tangent to each obstacle.
-
-    They share the pair of the obstacle's own faces on segment 0 (one Σβ >= 1 over
-    both), and make the first segment's test exact (see
-    :func:`planner.horizon.prune.silhouette_planes`). Their local index continues
-    after the obstacle's faces.
-    """
-    first = np.flatnonzero((batch["slot"] == 0) & (batch["kind"] == KIND_TRAJ) & ~batch["rec"])
-    if first.size == 0:
-        return None
-    owner, local, a_l = [], [], []
-    for p in first.tolist():
-        o = int(batch["item"][p])
-        a, _ = silhouette_planes(obs.polytopes[o], p0)
-        if a.shape[0] == 0:
-            continue
-        owner.append(np.full(a.shape[0], p))
-        local.append(obs.polytopes[o].n_faces + np.arange(a.shape[0]))
-        a_l.append(a)
-    if not owner:
-        return None
-    a = np.vstack(a_l)
-    b = a @ p0
-    return dict(kind=np.zeros(0, dtype=np.int64), slot=np.zeros(0, dtype=np.int64),
-                sslot=np.zeros(0, dtype=np.int64), item=np.zeros(0, dtype=np.int64),
-                rec=np.zeros(0, dtype=bool), owner=np.concatenate(owner),
-                local=np.concatenate(local), a=a, b0=b, b1=b, owner_is_global=np.ones(1))
-
-
 def _add_second_arrival(B: SparseBuilder, P: IntArray, g: IntArray, w2: FloatArray,
                         reach: ReachBoxes, eps: float, h: float, prune: bool) -> None:
     """Binaries ``h_k`` (w2 reached at step ``k``, after w1) costing ``(k - N) Δt``.
@@ -663,142 +679,6 @@ def _add_goal_bounds(
         B.add_rows(np.column_stack([base_c, g_c]), vals, U @ w1, INF)
         return
     B.add_rows(base_c, base_v, U @ w1, INF)
-
-
-def separation(
-    B: SparseBuilder, batches: list[dict[str, NDArray]], lo0: FloatArray, hi0: FloatArray,
-    lo1: FloatArray, hi1: FloatArray, P: IntArray, p0: FloatArray, X: IntArray,
-    s_grid: FloatArray, n: int, delta: float, prune: bool, w_rec: float, d: int,
-) -> tuple[SepTable, str]:
-    """Add the big-M rows of every (segment or piece, item) pair; formulation.md §1."""
-    if not batches:
-        return SepTable(f_a=np.zeros((0, d))), ""
-    # Concatenate the batches into one pair table and one face table.
-    kind, slot, sslot, item, rec = [], [], [], [], []
-    f_pair, f_local, f_a, f_b0, f_b1 = [], [], [], [], []
-    base = 0
-    for bt in batches:
-        kind.append(bt["kind"])
-        slot.append(bt["slot"])
-        sslot.append(bt["sslot"])
-        item.append(bt["item"])
-        rec.append(bt["rec"])
-        # A batch of extra faces for pairs already listed names them by global index.
-        f_pair.append(bt["owner"] if "owner_is_global" in bt else bt["owner"] + base)
-        f_local.append(bt["local"])
-        f_a.append(bt["a"])
-        f_b0.append(bt["b0"])
-        f_b1.append(bt["b1"])
-        base += bt["kind"].shape[0]
-    kind_a = np.concatenate(kind)
-    slot_a = np.concatenate(slot)
-    sslot_a = np.concatenate(sslot)
-    item_a = np.concatenate(item)
-    rec_a = np.concatenate(rec).astype(bool)
-    fp = np.concatenate(f_pair)
-    fl = np.concatenate(f_local)
-    a = np.vstack(f_a)
-    b0 = np.concatenate(f_b0)
-    b1 = np.concatenate(f_b1)
-    order = np.argsort(fp, kind="stable")  # faces grouped by pair (extra faces come last)
-    fp, fl, a, b0, b1 = fp[order], fl[order], a[order], b0[order], b1[order]
-    n_pairs = kind_a.size
-    if n_pairs == 0:
-        return SepTable(f_a=np.zeros((0, d))), ""
-    fs = sslot_a[fp]
-    is_los = kind_a[fp] == KIND_LOS
-    const0 = (~is_los) & (slot_a[fp] == 0)
-    min0 = box_min_dot(a, lo0[fs], hi0[fs])
-    max0 = box_max_dot(a, lo0[fs], hi0[fs])
-    min1 = box_min_dot(a, lo1[fs], hi1[fs])
-    max1 = box_max_dot(a, lo1[fs], hi1[fs])
-    f_rec = rec_a[fp]
-    # Recovery pairs: the slack makes every face usable (the plan leaves by the cheapest).
-    valid = ((max1 >= b1 - EPS) & (max0 >= b0 - EPS)) | f_rec
-    pair_rows_start = np.concatenate([[0], np.cumsum(np.bincount(fp, minlength=n_pairs))[:-1]])
-    if prune:
-        apart = (min0 >= b0) & (min1 >= b1) & ~f_rec
-        keep_pair = ~np.logical_or.reduceat(apart, pair_rows_start)
-        n_valid = np.add.reduceat(valid.astype(np.int64), pair_rows_start)
-        bad = keep_pair & (n_valid == 0)
-        if bad.any():
-            p = int(np.flatnonzero(bad)[0])
-            what = ("the line of sight" if kind_a[p] == KIND_LOS else "segment")
-            return SepTable(), (f"no face of item {int(item_a[p])} can be used on "
-                                f"{what} {int(slot_a[p])}")
-        keep_face = valid & keep_pair[fp]
-    else:
-        keep_pair = np.ones(n_pairs, dtype=bool)
-        keep_face = np.ones(fp.size, dtype=bool)
-    # Renumber kept pairs and faces.
-    pair_new = -np.ones(n_pairs, dtype=np.int64)
-    pair_new[keep_pair] = np.arange(int(keep_pair.sum()))
-    kf = np.flatnonzero(keep_face)
-    fp_k = pair_new[fp[kf]]
-    npk = int(keep_pair.sum())
-    counts = np.bincount(fp_k, minlength=npk)
-    multi = counts[fp_k] > 1 if prune else np.ones(kf.size, dtype=bool)
-    f_col = -np.ones(kf.size, dtype=np.int64)
-    n_beta = int(multi.sum())
-    f_col[multi] = B.add_cols(n_beta, 0.0, 1.0, integer=True)
-    sigma = -np.ones(npk, dtype=np.int64)
-    rec_k = rec_a[keep_pair]
-    if rec_k.any():
-        sigma[rec_k] = B.add_cols(int(rec_k.sum()), 0.0, INF, cost=w_rec)
-    # Σ β >= 1 for pairs with several usable faces.
-    mp = np.flatnonzero(np.bincount(fp_k[multi], minlength=npk) > 0)
-    if mp.size:
-        order = np.argsort(fp_k[multi], kind="stable")
-        beta_sorted = f_col[multi][order]
-        pair_sorted = fp_k[multi][order]
-        width = int(np.max(counts[mp]))
-        pos = np.arange(beta_sorted.size) - np.searchsorted(pair_sorted, pair_sorted)
-        grid = -np.ones((npk, width), dtype=np.int64)
-        grid[pair_sorted, pos] = beta_sorted
-        B.add_rows(grid[mp], 1.0, 1.0, INF)
-    # Rows, end by end.
-    a_k = a[kf]
-    bb = (b0[kf], b1[kf])
-    mins = (min0[kf], min1[kf])
-    los_k = is_los[kf]
-    const_k = const0[kf]
-    rec_f = f_rec[kf]
-    slot_f = slot_a[fp[kf]]
-    sig_f = sigma[fp_k]
-    for end in (0, 1):
-        # Margin: none on the line of sight (it ends on an obstacle vertex), and at a
-        # constant p_0 only the tolerance of the validity test.
-        margin = np.where(los_k, 0.0, delta)
-        if end == 0:
-            margin = np.where(const_k & ~rec_f, -EPS, margin)
-        Mv = np.maximum(bb[end] + margin - mins[end], 0.0)
-        Mv = np.where(f_col >= 0, Mv, 0.0)
-        need = np.ones(kf.size, dtype=bool)
-        if prune:
-            if end == 0:
-                need &= ~const_k | rec_f
-            need &= (mins[end] < bb[end] + margin) | ((end == 0) & const_k & rec_f)
-        tr = need & ~los_k
-        if tr.any():
-            step = slot_f[tr] + end
-            pc = P[step]
-            const = np.where(step == 0, a_k[tr] @ p0, 0.0)
-            cols = np.column_stack([pc, f_col[tr], sig_f[tr]])
-            vals = np.column_stack([a_k[tr], -Mv[tr], np.ones(int(tr.sum()))])
-            B.add_rows(cols, vals, bb[end][tr] + margin[tr] - Mv[tr] - const, INF)
-        lr = need & los_k
-        if lr.any():
-            s = s_grid[slot_f[lr] + end]
-            al = a_k[lr]
-            cols = np.column_stack([np.broadcast_to(P[n], (lr.sum(), d)),
-                                    np.broadcast_to(X, (lr.sum(), d)), f_col[lr]])
-            vals = np.column_stack([(1.0 - s)[:, None] * al, s[:, None] * al, -Mv[lr]])
-            B.add_rows(cols, vals, bb[end][lr] - Mv[lr], INF)
-    table = SepTable(
-        kind=kind_a[keep_pair], slot=slot_a[keep_pair], item=item_a[keep_pair], sigma=sigma,
-        f_pair=fp_k, f_local=fl[kf], f_col=f_col, f_a=a_k, f_b0=bb[0], f_b1=bb[1],
-    )
-    return table, ""
 
 
 def unpruned_size(inp: StepInput) -> MilpSize:

@@ -42,6 +42,7 @@ from planner.horizon.model import (
 )
 from planner.horizon.prune import boxes_overlap, expand_faces, inside_depth, segments_hit
 from planner.horizon.reference import Reference, shifted_plan
+from planner.horizon.separation import box_faces, box_offsets
 from planner.horizon.solver import MilpRun, run_highs
 from planner.horizon.types import (
     Binaries,
@@ -303,22 +304,23 @@ def _geometric_faces(inp: StepInput, pos: FloatArray, prefer: IntArray | None
         item_l.append(oi)
         face_l.append(local[best])
     if inp.d_sep > 0.0:
-        eye = np.vstack([np.eye(d), -np.eye(d)])
+        eye = box_faces(d)
         for j, other in enumerate(inp.others):
             q = other.positions
             n_seg = min(n, q.shape[0] - 1)
-            for k in range(n_seg):
-                b0 = eye @ q[k] + inp.d_sep
-                b1 = eye @ q[k + 1] + inp.d_sep
-                score = np.minimum(eye @ pos[k] - b0, eye @ pos[k + 1] - b1)
-                f = int(np.argmax(score))
-                ks.append(np.array([k]))
-                a_l.append(eye[f][None, :])
-                b0_l.append(b0[f:f + 1])
-                b1_l.append(b1[f:f + 1])
-                kind_l.append(np.array([KIND_UAV]))
-                item_l.append(np.array([j]))
-                face_l.append(np.array([f]))
+            if n_seg <= 0:
+                continue
+            b = box_offsets(q[:n_seg + 1], inp.d_sep)
+            own = pos[:n_seg + 1] @ eye.T
+            f = np.argmax(np.minimum(own[:-1] - b[:-1], own[1:] - b[1:]), axis=1)
+            k = np.arange(n_seg)
+            ks.append(k)
+            a_l.append(eye[f])
+            b0_l.append(b[k, f])
+            b1_l.append(b[k + 1, f])
+            kind_l.append(np.full(n_seg, KIND_UAV))
+            item_l.append(np.full(n_seg, j))
+            face_l.append(f)
     if not ks:
         e = np.zeros(0, dtype=np.int64)
         return CorridorFaces(e, np.zeros((0, d)), np.zeros(0), np.zeros(0)), (e, e, e, e)
