@@ -47,7 +47,7 @@ Objective (eq. 21 made consistent, in seconds of remaining mission):
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, field
 
 import numpy as np
 from numpy.typing import NDArray
@@ -147,6 +147,10 @@ class StepModel:
     z_floor: FloatArray | None = None
     """(N+1,): the terrain floor each sample keeps above (-inf where its segments are
     exact; see planner.horizon.floors), None when no segment has a floor."""
+    X: IntArray = field(default_factory=lambda: np.zeros(0, dtype=np.int64))
+    """(d,): the columns of ``x_opt`` (empty when the model has none)."""
+    speed_sides: int = 8
+    """Sides of the speed polygon, whose directions also measure the terminal line."""
 
 
 def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes,
@@ -258,7 +262,7 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
         size=MilpSize(milp.n_cols, int(milp.integer.sum()), milp.n_rows,
                       int(milp.matrix.nnz)),
         size_unpruned=unpruned_size(inp), los_tests=st.o.line_of_sight_tests,
-        reach_accel=inp.limits.a_max, z_floor=z_floor,
+        reach_accel=inp.limits.a_max, z_floor=z_floor, X=cp.X, speed_sides=st.o.speed_sides,
     )
 
 
@@ -292,14 +296,29 @@ def _search_boxes(inp: StepInput, reference: Reference | None) -> _Step | StepMo
                  floored=floored, floor_rec=floor_rec)
 
 
+def altitude_cap(inp: StepInput) -> float:
+    """``z_α``: the altitude the route in view needs, ``max(z_ref, z_w1, z_w2)``; the
+    altitude penalty counts only metres above it (see :func:`_add_line_column_and_altitude`)."""
+    return max([inp.options.altitude_reference] + [float(g.position[2]) for g in inp.goals])
+
+
 def _add_line_column_and_altitude(B: SparseBuilder, st: _Step, P: IntArray) -> int:
-    """The ``l_line`` column (cost ``1/v_max``) and the altitude term ``α Σ (z_k - z_ref)``."""
+    """The ``l_line`` column (cost ``1/v_max``) and the altitude term
+    ``α Σ_k e_k``, ``e_k >= z_k - z_α``, ``e_k >= 0`` (:func:`altitude_cap`).
+
+    Only the altitude above what the route in view needs is penalised: below ``z_α``
+    every plan costs its time-to-go alone, so no plan gains by staying low and
+    climbing later (the stall of :mod:`planner.horizon.liveness`), while a hill taller
+    than the route is still flown around when ``α`` is large (paper Figure 9). An
+    ``e_k`` exists only where the search box reaches above ``z_α``.
+    """
     o = st.o
-    n = st.n
     L = int(B.add_cols(1, 0.0, INF, cost=1.0 / st.inp.limits.v_max)[0])
     if st.d == 3 and o.altitude_weight > 0.0:
-        B.add_cost(P[1:, 2], np.full(n, o.altitude_weight))
-        B.offset -= o.altitude_weight * n * o.altitude_reference
+        cap = altitude_cap(st.inp)
+        ks = np.flatnonzero(st.reach.p_hi[1:, 2] > cap) + 1
+        e = B.add_cols(ks.size, 0.0, INF, cost=o.altitude_weight)
+        B.add_rows(np.column_stack([e, P[ks, 2]]), np.array([1.0, -1.0]), -cap, INF)
     return L
 
 

@@ -31,6 +31,14 @@ from numpy.typing import NDArray
 from planner.geometry import EPS
 from planner.horizon.brake import brake_plan, sanitise_setpoint
 from planner.horizon.corridor import W_TRACK, W_TRACK_BRAKE, CorridorFaces, corridor_plan
+from planner.horizon.liveness import (
+    is_idle,
+    keeps_promise,
+    promise_weight,
+    promised_step,
+    with_earliness,
+    with_promise,
+)
 from planner.horizon.model import (
     KIND_LOS,
     KIND_TRAJ,
@@ -120,6 +128,8 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
                         start_idx=start_idx, start_val=start_val)
         if run.x is not None:
             dec = decode(model, run.x)
+            model, run, dec = _keep_promise(inp, model, ref, run, dec, limit, start_idx,
+                                            start_val)
             if _plan_ok(inp, dec.positions):
                 return _Tried(_milp_result(inp, model, run, dec, warm_given, clock, t0,
                                            build_s, limit),
@@ -131,6 +141,42 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
 
 
 # ----------------------------------------------------------------------------- MILP
+
+
+def _keep_promise(inp: StepInput, model: StepModel, ref: Reference | None, run: MilpRun,
+                  dec: Decoded, limit: float, start_idx: IntArray | None,
+                  start_val: FloatArray | None) -> tuple[StepModel, MilpRun, Decoded]:
+    """The liveness rules (:mod:`planner.horizon.liveness`), lazily. A plan that reaches
+    w1 later than the shifted previous plan does, or whose first step is idle, is
+    solved again in what is left of the budget: with the promise row; and, when idle,
+    with sample ``N - 1``'s time-to-go priced and without terrain floors."""
+    k = promised_step(inp, model, ref)
+    idle = is_idle(inp, dec.positions)
+    left = limit - run.run_time
+    if (keeps_promise(dec.reach_step, k) and not idle) or left <= 0.0:
+        return model, run, dec
+    again_inp, again = inp, model
+    if idle and model.z_floor is not None:
+        exact = replace(inp, options=replace(inp.options, terrain_exact_segments=None))
+        rebuilt = build_step_model(exact, ref)
+        if rebuilt.milp is not None:
+            again_inp, again = exact, rebuilt
+            start_idx = start_val = None
+            if ref is not None and inp.options.use_warm_start:
+                start_idx, start_val, _, _ = warm_start_values(again, exact, ref)
+            k = promised_step(exact, again, ref)
+    if idle and again.X.size:
+        again = with_earliness(again, inp.limits.v_max)
+    if k >= 1:
+        again = with_promise(again, k, promise_weight(again_inp, again))
+    assert again.milp is not None
+    o = inp.options
+    res = run_highs(again.milp, time_limit=left, mip_rel_gap=o.mip_rel_gap, seed=o.seed,
+                    start_idx=start_idx, start_val=start_val)
+    x = res.x
+    if x is None:
+        return model, run, dec
+    return again, replace(res, run_time=run.run_time + res.run_time), decode(again, x)
 
 
 def _milp_result(inp: StepInput, model: StepModel, run: MilpRun, dec: Decoded,
