@@ -10,9 +10,12 @@ Prints tables and writes JSON (default bench/results/horizon.json):
 * MILP size per step before and after pruning;
 * safety on every example and on random 2D and 3D scenarios (and random missions low
   over a random DEM, with terrain floors): flown segments collision-free, within
-  v_max and a_max, every waypoint reached.
+  v_max and a_max, every waypoint reached;
+* liveness: the share of random missions over random DEMs (hills and ridges up to
+  70 m, each layout at α = 0, 0.02, 0.1, 1) that complete, and the time cost of α
+  (flown time against the α = 0 flight).
 
-    .venv/bin/python bench/horizon.py [--quick] [--json OUT] [--random N]
+    .venv/bin/python bench/horizon.py [--quick] [--json OUT] [--random N] [--liveness N]
 """
 
 from __future__ import annotations
@@ -171,10 +174,48 @@ def random_terrain_scenario(rng: np.random.Generator, i: int) -> dict[str, Any]:
             "vehicles": vehicles, "waypoints": waypoints, "obstacles": buildings}
 
 
+def liveness(layouts: int, seed: int = 3) -> dict[str, Any]:
+    """Random missions over random DEMs (tests/terrain_missions.py), each layout at every
+    altitude weight: the share that completes (target 100 %) and each α's flown time
+    against the α = 0 flight of the same layout (the time cost of α)."""
+    sys.path.insert(0, str(ROOT))
+    from tests.terrain_missions import ALPHAS, missions
+
+    flown: dict[tuple[int, float], float] = {}
+    failed = []
+    t0 = time.perf_counter()
+    for i, alpha, data in missions(seed, layouts):
+        s = scenario_from_dict(data)
+        res = fly(s)
+        clean = not [v for f in res.flights.values() for v in flight_violations(s, f)]
+        flown[(i, alpha)] = res.mission_time
+        if not (res.completed and clean):
+            failed.append({"layout": i, "alpha": alpha, "completed": res.completed,
+                           "clean": clean})
+    wall = time.perf_counter() - t0
+    out: dict[str, Any] = {"missions": len(flown), "completed_share": 1 - len(failed) / len(flown),
+                           "failures": failed, "wall_s": wall, "time_cost": {}}
+    print(f"liveness: {len(flown) - len(failed)}/{len(flown)} random DEM missions complete "
+          f"({100 * out['completed_share']:.1f} %), {wall:.0f} s")
+    for a in ALPHAS[1:]:
+        r = np.array([flown[(i, a)] / flown[(i, 0.0)] for i in range(layouts)
+                      if np.isfinite(flown[(i, a)]) and np.isfinite(flown[(i, 0.0)])])
+        out["time_cost"][str(a)] = {"mean_ratio": float(r.mean()), "max_ratio": float(r.max()),
+                                    "slower": int(np.sum(r > 1.0)), "layouts": int(r.size)}
+        print(f"  alpha {a:<4}: flown time / alpha-0 flight: mean {r.mean():.3f}, "
+              f"max {r.max():.3f}, slower in {int(np.sum(r > 1.0))}/{r.size} layouts")
+    for f in failed:
+        print(f"  layout {f['layout']} alpha {f['alpha']}: completed={f['completed']} "
+              f"clean={f['clean']}")
+    return out
+
+
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="fewer scenarios and budgets")
     ap.add_argument("--random", type=int, default=50, help="random scenarios per dimension")
+    ap.add_argument("--liveness", type=int, default=40,
+                    help="random DEM layouts for the liveness share (x4 altitude weights)")
     ap.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "horizon.json")
     args = ap.parse_args()
     if hasattr(os, "sched_setaffinity"):
@@ -277,6 +318,8 @@ def main() -> int:
     for r in bad:
         print(f"  {r['case']}: completed={r['completed']} violations={r['violations']} "
               f"{r['first']}")
+
+    out["liveness"] = liveness(layouts=8 if args.quick else args.liveness)
 
     args.json.parent.mkdir(parents=True, exist_ok=True)
     args.json.write_text(json.dumps(out, indent=1, default=float) + "\n")

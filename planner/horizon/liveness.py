@@ -102,8 +102,9 @@ def promise_weight(inp: StepInput, model: StepModel) -> float:
 
     Time: at most ``N Δt + v_max/(2 a_max)`` plus twice the terminal line across the
     hull of ``p_N``'s box and the cost points (once more for :func:`with_earliness`),
-    their largest cost and the route after w1, over ``v_max``; altitude: ``α Σ_k (z_hi - z_lo)``; smoothing: ``ρ N d a_max``; plus
-    the recovery weight (a slack's price is never worth a broken promise either).
+    their largest cost and the route after w1, over ``v_max``; altitude:
+    ``α Σ_k (z_hi - z_lo)``; smoothing: ``ρ N d a_max``; plus the recovery weight (a
+    slack's price is never worth a broken promise either).
     """
     o = inp.options
     lim = inp.limits
