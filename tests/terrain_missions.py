@@ -1,7 +1,8 @@
 """Small random missions over random DEMs, for the liveness property test and bench.
 
-A mission: a DEM of 7-9 cells of 10 m a side with one or two hills or ridges up to
-70 m, 1-3 UAVs and 1-3 waypoints 3-40 m above the terrain the planner sees (the
+A mission: a DEM of 7-9 cells (6-7 when ``tiny``) of 10 m a side with one or two
+hills or ridges up to 70 m, 1-3 UAVs and 1-3 waypoints (1-2 when ``tiny``) 3-40 m
+above the terrain the planner sees (the
 quantised terrain boxes, see :mod:`planner.terrain`), with the terrain settings of
 ``examples/terrain-3d.yaml`` (a search tube, terrain floors after 3 exact segments,
 no terrain in the aim line). Everything is drawn from one ``numpy`` generator, so a
@@ -24,9 +25,10 @@ HEIGHT_STEP = 4.0
 MARGIN = 0.5
 
 
-def random_dem(rng: np.random.Generator) -> np.ndarray:
-    """Heights [m] of a small grid: one or two hills or ridges, the highest up to 70 m."""
-    n = int(rng.integers(7, 10))
+def random_dem(rng: np.random.Generator, cells: tuple[int, int] = (7, 9)) -> np.ndarray:
+    """Heights [m] of a small grid (``cells`` a side, inclusive range): one or two hills
+    or ridges, the highest up to 70 m."""
+    n = int(rng.integers(cells[0], cells[1] + 1))
     c = (np.arange(n) + 0.5) * CELL
     xx, yy = np.meshgrid(c, c)
     heights = np.zeros((n, n))
@@ -54,9 +56,13 @@ def terrain_tops(heights: np.ndarray) -> np.ndarray:
     return floor + np.ceil((true_tops - floor) / HEIGHT_STEP - 1e-9) * HEIGHT_STEP
 
 
-def random_terrain_mission(rng: np.random.Generator, i: int, alpha: float) -> dict[str, Any]:
-    """One mission as a scenario dict (``scenario_from_dict``), flown with weight ``alpha``."""
-    heights = random_dem(rng)
+def random_terrain_mission(rng: np.random.Generator, i: int, alpha: float, *,
+                           tiny: bool = False) -> dict[str, Any]:
+    """One mission as a scenario dict (``scenario_from_dict``), flown with weight ``alpha``.
+
+    ``tiny`` (the test suite's): a DEM of 6-7 cells, 1-2 waypoints, a horizon of 6.
+    """
+    heights = random_dem(rng, (6, 7) if tiny else (7, 9))
     tops = terrain_tops(heights)
     n = heights.shape[0]
     span = n * CELL
@@ -76,10 +82,10 @@ def random_terrain_mission(rng: np.random.Generator, i: int, alpha: float) -> di
     vehicles = [{"id": f"u{k}", "start": point(used), "v_max": float(rng.uniform(4.0, 8.0)),
                  "a_max": float(rng.uniform(2.0, 4.0))} for k in range(n_uav)]
     waypoints = [{"id": f"w{k}", "position": point(used)}
-                 for k in range(int(rng.integers(1, 4)))]
+                 for k in range(int(rng.integers(1, 3 if tiny else 4)))]
     return {"name": f"dem-{i}", "dimensions": 3, "safety_margin": MARGIN,
             "min_separation": 3.0,
-            "planning": {"horizon": 8, "speed_sides": 8, "accel_sides": 8,
+            "planning": {"horizon": 6 if tiny else 8, "speed_sides": 8, "accel_sides": 8,
                          "waypoint_tolerance": 1.5, "max_steps": 150,
                          "line_of_sight_terrain": False, "search_tube": 30.0,
                          "terrain_exact_segments": 3},
@@ -89,11 +95,12 @@ def random_terrain_mission(rng: np.random.Generator, i: int, alpha: float) -> di
             "vehicles": vehicles, "waypoints": waypoints, "obstacles": []}
 
 
-def missions(seed: int, layouts: int) -> list[tuple[int, float, dict[str, Any]]]:
+def missions(seed: int, layouts: int, *, tiny: bool = False
+             ) -> list[tuple[int, float, dict[str, Any]]]:
     """``layouts`` random missions, each at every α of :data:`ALPHAS` (same layout)."""
     out = []
     for i in range(layouts):
         for alpha in ALPHAS:
             rng = np.random.default_rng([seed, i])
-            out.append((i, alpha, random_terrain_mission(rng, i, alpha)))
+            out.append((i, alpha, random_terrain_mission(rng, i, alpha, tiny=tiny)))
     return out

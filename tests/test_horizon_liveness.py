@@ -50,7 +50,7 @@ def test_random_missions_over_random_terrain_all_complete_at_every_altitude_weig
     t0 = time.perf_counter()
     flown: dict[tuple[int, float], float] = {}
     failures: list[str] = []
-    for i, alpha, data in missions(SEED, LAYOUTS):
+    for i, alpha, data in missions(SEED, LAYOUTS, tiny=True):
         s = scenario_from_dict(data)
         res = fly_mission(s, assign_mission(s).routes())
         bad = [v for f in res.flights.values() for v in flight_violations(s, f)]
@@ -167,3 +167,13 @@ def test_an_idle_plan_is_detected_and_the_earliness_term_breaks_the_tie() -> Non
     gap = float(np.max(np.abs(dec.positions[-2] - dec.cost_point))) if dec.cost_point is not None \
         else 0.0
     assert run.x[-1] >= gap * 0.9 - 1e-6
+
+
+def test_unpruned_size_counts_the_altitude_excess_columns() -> None:
+    for alpha in (0.0, 0.5):
+        inp = _stall_input(alpha)
+        inp = replace(inp, options=replace(inp.options, prune=False,
+                                           first_segment_tangents=False))
+        m = build_step_model(inp)
+        assert (m.size.variables, m.size.binaries, m.size.rows) == (
+            m.size_unpruned.variables, m.size_unpruned.binaries, m.size_unpruned.rows)

@@ -1,51 +1,76 @@
-"""Liveness: a promised arrival never slips, so the vehicle cannot stall.
+"""Liveness: why a UAV cannot hover for ever below its waypoint.
 
 **The stall.** The step objective (formulation.md §3, eq. 21 made consistent) prices
 the route left after the horizon from ``p_N`` only: ``(l_line + c_opt)/v_max``, or
 the arrival time once w1 is within the horizon. Two plans that end at the same
-``p_N`` cost the same time, whatever they do before. When ``p_N`` is held (w1's
-ε-box, a terrain floor over the next waypoint, the end of the search tube), the plan
-"hold one step, then do what the previous plan did" ends where that plan ends, and
-with an altitude weight ``α > 0`` it is *cheaper*: it spends one more step low,
-``α (z_N - z_0)`` less. It is then optimal at every step, and the vehicle holds for
-ever below its waypoint, each step promising to reach it four steps later.
+``p_N`` cost the same time whatever they do before, and the plan "hold one step,
+then fly what the previous plan flew" ends where that plan ends whenever ``p_N`` is
+held in place: by w1's ε-box, by a terrain floor (:mod:`planner.horizon.floors`),
+by the end of the search tube. With ``α = 0`` it ties; with an altitude penalty
+``α Σ_k (z_k - z_ref)`` it is *cheaper* (one more step low, ``α (z_N - z_0)``
+less), and more generally any climb the route needs is cheaper just beyond the
+horizon, where it costs nothing. Optimal at every step, such a plan never starts:
+random missions over hills stalled in one case in ten at ``α = 0.02-0.1`` and in
+most at ``α = 1``. Three rules, each a row or a column of the step MILP, close it.
 
-**The rule.** Let ``k*`` be the step at which the shifted previous plan (the
-*witness*, :func:`planner.horizon.reference.shifted_plan`) is inside w1's ε-box,
-``|p_k - w1|_∞ <= ε`` (failing that, the previous plan's reach step less one, as the
-warm start does). The step MILP gets one row and one slack column
+**1. The penalty is time-consistent** (:func:`planner.horizon.model.altitude_cap`).
+Only the metres above the altitude the route in view needs are penalised,
+``α Σ_k max(0, z_k - z_α)`` with ``z_α = max(z_ref, z_w1, z_w2)``. Every plan whose
+samples stay at or below ``z_α`` then costs its time-to-go alone, the α = 0
+objective, so no climb the route needs is worth deferring; and a hill taller than
+the route is still flown around when ``α`` is large (paper Figure 9, where the goal
+is low and the hill is not).
+
+**2. A promised arrival never slips** (:func:`promised_step`, :func:`with_promise`).
+Let ``k*`` be the step at which the shifted previous plan (the *witness*,
+:func:`planner.horizon.reference.shifted_plan`) is inside w1's ε-box,
+``|p_k - w1|_∞ <= ε``. The step gets one row and one slack column
 
     Σ_{k <= k*} g_k + s >= 1,     s >= 0,  cost W s                      (promise)
 
-with ``g_k`` the reach binaries of eqs. 19-20: w1 is reached by step ``k*``.
-``W`` (:func:`promise_weight`) exceeds the spread of every other term of the
-objective over the step's search boxes (time, altitude, smoothing), so a plan with
-``s > 0`` costs more than the witness whenever the witness is feasible.
+with ``g_k`` the reach binaries of eqs. 19-20, and ``W`` (:func:`promise_weight`)
+larger than the spread of every other term of the objective over the step's search
+boxes. Suppose the plan flown at time ``t`` reaches w1 at step ``k ≥ 1``. At
+``t + Δt`` the witness reaches it at ``k - 1`` and is feasible: it lies in the search
+tube, which is centred on it (:func:`planner.horizon.reach.tube_boxes`), and keeps
+the faces the previous plan kept. So ``s = 0`` is attainable, every plan with
+``s > 0`` costs more than the witness, and the new optimum (or any incumbent better
+than the witness, which is HiGHS's MIP start) reaches w1 by ``k - 1``. By induction
+the promise counts down ``k, k - 1, …, 1``: w1 is reached within ``k`` steps of the
+first plan that reaches it, and the navigator moves on to the next waypoint.
 
-**Why the vehicle cannot stall.** Suppose at time ``t`` the flown plan reaches w1 at
-step ``k ≤ N`` (``k ≥ 1``). The vehicle flies its first step, so at ``t + Δt`` the
-witness reaches w1 at step ``k - 1`` (the same accelerations from the state they
-led to) and is feasible in the new MILP: it lies in the search tube, which is
-centred on it (:func:`planner.horizon.reach.tube_boxes`), and keeps every face the
-previous plan kept. Hence ``s = 0`` is attainable, every plan with ``s > 0`` costs
-more than the witness, and the new optimum (or any incumbent better than the
-witness, which HiGHS is given as its MIP start) reaches w1 by step ``k - 1``. By
-induction the promised step counts down ``k, k - 1, …, 1``: w1 is reached within
-``k`` steps of the first plan that reaches it, and the navigator moves on to the
-next waypoint, where the argument starts again. Before w1 is within the horizon no
-``p_N`` holds the plan: a deferred plan ends where the undeferred one was a step
-earlier, short of it by that step, which costs ``Δt · |v_N| / v_max`` of time-to-go;
-what is left is the terminal cost the planner already had.
+**3. An idle first step is not accepted as it is** (:func:`is_idle`,
+:func:`with_earliness`). Before w1 is within the horizon a held ``p_N`` (a terrain
+floor over a low waypoint, say) still ties every departure time. A plan whose first
+step leaves the vehicle where it is, away from w1, is solved again without terrain
+floors (the floors only ever remove plans: without them the held ``p_N`` is free
+again) and with the time-to-go of sample ``N - 1`` priced as well,
+``l' >= u_m . (x_opt - p_{N-1})`` at ``1/v_max``: of two plans ending at the same
+``p_N`` the one that gets there a step sooner is strictly cheaper, so "go now" wins
+the tie that "wait" used to win. A plan that must wait (another UAV in the way) still
+waits: the rule changes the price of waiting, not what is feasible.
 
-The rule is enforced lazily (:mod:`planner.horizon.step`): a step whose optimum
-keeps the promise is solved once, exactly as without the rule (an optimum of the
-relaxation that is feasible for the promise is an optimum with it); only a step whose
-plan breaks it is solved again with the row, from the same MIP start, in what is left
-of its budget. Honest limits: the witness is only as feasible as the measured state
-is close to the planned one (the slack keeps the MILP feasible otherwise); a step
-cut short by its budget keeps whatever HiGHS found; and a terrain-floored model
-(:mod:`planner.horizon.floors`) may exclude the witness, when the promise is
-only as good as the exact model's retry.
+**Why the vehicle cannot stall.** Far from w1, ``p_N`` is not held, and a deferred plan
+ends a step short of the undeferred one, ``Δt |v_N| / v_max`` more time-to-go for no
+gain below ``z_α`` (rule 1); where ``p_N`` is held, rule 3 makes the deferral cost
+that step; once a plan reaches w1, rule 2 brings the vehicle there in at most ``N``
+steps. So from every state the planner accepts, each waypoint is reached and the
+route completes. The property test (tests/test_horizon_liveness.py: 104 random
+missions over random DEMs, α = 0, 0.02, 0.1 and 1) and ``bench/horizon.py`` measure
+it; without the three rules 48 of the test's 104 missions do not complete.
+
+**Limits, honestly.** Rule 2 holds only as far as the witness is feasible: the measured
+state must be the planned one (in simulation it is; a real vehicle's few centimetres
+are absorbed by the slack, which then lets the promise slip by a step rather than fail
+the MILP), and the witness's last, extended segment must be clear. Rule 3's price is
+one time-to-go against the altitude above ``z_α``, so with a large ``α`` a climb
+*above* the route (a ridge with no way round) can still be deferred while its
+penalty exceeds the step it saves. Rules 2 and 3 are enforced lazily
+(:mod:`planner.horizon.step`): a step whose optimum keeps the promise and moves is
+solved once, exactly as without them (an optimum of the relaxation that satisfies
+the extra rows is an optimum with them); only the others are solved again, from the
+same MIP start, in what is left of the budget, and a step cut short by its budget
+keeps what HiGHS found.
 """
 
 from __future__ import annotations

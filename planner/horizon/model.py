@@ -42,7 +42,10 @@ Objective (eq. 21 made consistent, in seconds of remaining mission):
 - w1 final: ``Σ k Δt g_k + (1 - Σ g)(N Δt + v_max/(2 a_max) + (l_line + c_opt)/v_max)``
   (``l_line`` is released when ``Σ g = 1``; the braking term ``v_max / (2 a_max)``
   keeps the two branches in the same units: arrival at rest);
-- plus ``α Σ_k (z_k - z_ref)`` (3D), ``ρ Σ |a_k|₁`` and the recovery penalty.
+- plus ``α Σ_k max(0, z_k - z_α)``, ``z_α = max(z_ref, z_w1, z_w2)`` (3D: only the
+  altitude above what the route in view needs, so that no needed climb is worth
+  deferring; see :mod:`planner.horizon.liveness`), ``ρ Σ |a_k|₁`` and the recovery
+  penalty.
 """
 
 from __future__ import annotations
@@ -316,7 +319,8 @@ def _add_line_column_and_altitude(B: SparseBuilder, st: _Step, P: IntArray) -> i
     L = int(B.add_cols(1, 0.0, INF, cost=1.0 / st.inp.limits.v_max)[0])
     if st.d == 3 and o.altitude_weight > 0.0:
         cap = altitude_cap(st.inp)
-        ks = np.flatnonzero(st.reach.p_hi[1:, 2] > cap) + 1
+        ks = (np.flatnonzero(st.reach.p_hi[1:, 2] > cap) + 1 if o.prune
+              else np.arange(1, st.n + 1))
         e = B.add_cols(ks.size, 0.0, INF, cost=o.altitude_weight)
         B.add_rows(np.column_stack([e, P[ks, 2]]), np.array([1.0, -1.0]), -cap, INF)
     return L
@@ -722,7 +726,9 @@ def unpruned_size(inp: StepInput) -> MilpSize:
     n_lam = sum(max(1, int(np.isfinite(m.costs).sum())) for m in maps)
     n_g = 0 if mode == "single" else n
     n_h = n - 1 if mode == "switch" else 0  # w2 arrival at steps 2..N (after w1)
-    cont = 3 * n * d + (n * d if o.smoothing > 0 else 0) + 1 + (n if floor_rec else 0) + d + 1
+    n_alt = n if d == 3 and o.altitude_weight > 0.0 else 0  # e_k >= z_k - z_α
+    cont = (3 * n * d + (n * d if o.smoothing > 0 else 0) + 1 + (n if floor_rec else 0) + d + 1
+            + n_alt)
     n_sig = n * int(rec_obs.sum())
     uav_bin = 0
     uav_rows = 0
@@ -742,7 +748,7 @@ def unpruned_size(inp: StepInput) -> MilpSize:
             + (2 if mode == "switch" else 1) + ns * (3 if mode == "switch" else 2)
             + (ns if n_g else 0) + d + 1
             + (n if floor_rec else 0) + obs_rows
-            + uav_rows + (1 + n_h * (2 * d + 1) if n_h else 0))
+            + uav_rows + (1 + n_h * (2 * d + 1) if n_h else 0) + n_alt)
     return MilpSize(cont + n_sig + binaries, binaries, rows, 0)
 
 
