@@ -11,7 +11,9 @@ Order of resort (architecture.md):
    solution as MIP start, time limit = budget less build time. Solved to its gap:
    ``OPTIMAL``; stopped at the limit with a solution: ``INCUMBENT``. With terrain
    floors (:mod:`planner.horizon.floors`), a model HiGHS proves infeasible is built
-   and solved again without them, in what is left of the budget.
+   and solved again without them, in what is left of the budget. A plan that breaks
+   its arrival promise or whose first step is idle is solved again under the
+   liveness rules (:mod:`planner.horizon.liveness`), also in what is left.
 2. No solution (infeasible, or nothing by the limit): the OSQP QP on the corridor
    of the shifted previous binaries (:mod:`planner.horizon.corridor`): ``CORRIDOR``.
 3. That fails too: brake along ``-v`` to a stop: ``BRAKE``.
@@ -128,8 +130,8 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
                         start_idx=start_idx, start_val=start_val)
         if run.x is not None:
             dec = decode(model, run.x)
-            model, run, dec = _keep_promise(inp, model, ref, run, dec, limit, start_idx,
-                                            start_val)
+            model, run, dec = _keep_live(inp, model, ref, run, dec, limit, start_idx,
+                                         start_val)
             if _plan_ok(inp, dec.positions):
                 return _Tried(_milp_result(inp, model, run, dec, warm_given, clock, t0,
                                            build_s, limit),
@@ -143,9 +145,9 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
 # ----------------------------------------------------------------------------- MILP
 
 
-def _keep_promise(inp: StepInput, model: StepModel, ref: Reference | None, run: MilpRun,
-                  dec: Decoded, limit: float, start_idx: IntArray | None,
-                  start_val: FloatArray | None) -> tuple[StepModel, MilpRun, Decoded]:
+def _keep_live(inp: StepInput, model: StepModel, ref: Reference | None, run: MilpRun,
+               dec: Decoded, limit: float, start_idx: IntArray | None,
+               start_val: FloatArray | None) -> tuple[StepModel, MilpRun, Decoded]:
     """The liveness rules (:mod:`planner.horizon.liveness`), lazily. A plan that reaches
     w1 later than the shifted previous plan does, or whose first step is idle, is
     solved again in what is left of the budget: with the promise row; and, when idle,
