@@ -27,15 +27,18 @@ def golden_path(name: str) -> Path:
 
 
 def record_mission(scenario_path: Path, out: Path) -> None:
-    """Plan the scenario's whole mission offline and record every solve to ``out``."""
+    """Plan the scenario's whole mission offline and record every solve to ``out``
+    (replaced if it exists: an explicit output, like ``skein plan --record``)."""
     from planner.mission import fly_mission
     from planner.scenario import load_scenario
     from planner.tasking import assign_mission
+    from replay.recorder import IfExists
     from replay.solve_log import SolveRecorder
 
     scenario = load_scenario(scenario_path)
     ma = assign_mission(scenario)
-    with SolveRecorder.open(out, scenario, source="golden") as rec:
+    with SolveRecorder.open(out, scenario, source="golden",
+                            if_exists=IfExists.OVERWRITE) as rec:
         rec.assignment(ma.routes(), makespan_s=ma.result.makespan, mip_gap=ma.result.mip_gap,
                        method=ma.result.method)
         result = fly_mission(scenario, ma.routes(), clock=time.perf_counter, on_solve=rec.solve)

@@ -2,7 +2,7 @@
 
 :func:`plan_step` is a pure function of its :class:`~planner.horizon.types.StepInput`
 (and of the wall clock only through the optional ``clock`` and HiGHS's time
-limit): call it once per ``Δt`` with the measured state and the previous result's
+time_limit_s): call it once per ``Δt`` with the measured state and the previous result's
 :meth:`~planner.horizon.types.StepResult.warm_start`, fly ``result.setpoint``.
 
 Order of resort (architecture.md):
@@ -11,8 +11,10 @@ Order of resort (architecture.md):
    solution as MIP start, time limit = ``options.budget_s`` less build time. Solved to its gap:
    ``OPTIMAL``; stopped at the limit with a solution: ``INCUMBENT``. With terrain
    floors (:mod:`planner.horizon.floors`), a model HiGHS proves infeasible is built
-   and solved again without them, in what is left of the budget.
-2. No solution (infeasible, or nothing by the limit): the OSQP QP on the corridor
+   and solved again without them, in what is left of the budget. A plan that breaks
+   its arrival promise or whose first step is idle is solved again under the
+   liveness rules (:mod:`planner.horizon.liveness`), also in what is left.
+2. No solution (infeasible, or nothing by the time_limit_s): the OSQP QP on the corridor
    of the shifted previous binaries (:mod:`planner.horizon.corridor`): ``CORRIDOR``.
 3. That fails too: brake along ``-v`` to a stop: ``BRAKE``.
 
@@ -32,6 +34,14 @@ from planner.geometry import EPS
 from planner.highs import MilpRun, run_highs
 from planner.horizon.brake import brake_plan, sanitise_setpoint
 from planner.horizon.corridor import W_TRACK, W_TRACK_BRAKE, CorridorFaces, corridor_plan
+from planner.horizon.liveness import (
+    is_idle,
+    keeps_promise,
+    promise_weight,
+    promised_step,
+    with_earliness,
+    with_promise,
+)
 from planner.horizon.model import (
     KIND_LOS,
     KIND_TRAJ,
@@ -43,6 +53,7 @@ from planner.horizon.model import (
 )
 from planner.horizon.prune import boxes_overlap, expand_faces, inside_depth, segments_hit
 from planner.horizon.reference import Reference, shifted_plan
+from planner.horizon.separation import box_faces, box_offsets
 from planner.horizon.types import (
     Binaries,
     PlanStatus,
@@ -119,6 +130,8 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
                         seed=o.seed, start_idx=start_idx, start_val=start_val)
         if run.x is not None:
             dec = decode(model, run.x)
+            model, run, dec = _keep_live(inp, model, ref, run, dec, time_limit_s, start_idx,
+                                         start_val)
             if _plan_ok(inp, dec.positions):
                 return _Tried(_milp_result(inp, model, run, dec, warm_given, clock, t0,
                                            build_s, time_limit_s),
@@ -130,6 +143,42 @@ def _try_milp(inp: StepInput, ref: Reference | None, clock: Clock | None,
 
 
 # ----------------------------------------------------------------------------- MILP
+
+
+def _keep_live(inp: StepInput, model: StepModel, ref: Reference | None, run: MilpRun,
+               dec: Decoded, time_limit_s: float, start_idx: IntArray | None,
+               start_val: FloatArray | None) -> tuple[StepModel, MilpRun, Decoded]:
+    """The liveness rules (:mod:`planner.horizon.liveness`), lazily. A plan that reaches
+    w1 later than the shifted previous plan does, or whose first step is idle, is
+    solved again in what is left of the budget: with the promise row; and, when idle,
+    with sample ``N - 1``'s time-to-go priced and without terrain floors."""
+    k = promised_step(inp, model, ref)
+    idle = is_idle(inp, dec.positions)
+    left = time_limit_s - run.run_time_s
+    if (keeps_promise(dec.reach_step, k) and not idle) or left <= 0.0:
+        return model, run, dec
+    again_inp, again = inp, model
+    if idle and model.z_floor is not None:
+        exact = replace(inp, options=replace(inp.options, terrain_exact_segments=None))
+        rebuilt = build_step_model(exact, ref)
+        if rebuilt.milp is not None:
+            again_inp, again = exact, rebuilt
+            start_idx = start_val = None
+            if ref is not None and inp.options.use_warm_start:
+                start_idx, start_val, _, _ = warm_start_values(again, exact, ref)
+            k = promised_step(exact, again, ref)
+    if idle and again.X.size:
+        again = with_earliness(again, inp.limits.v_max)
+    if k >= 1:
+        again = with_promise(again, k, promise_weight(again_inp, again))
+    assert again.milp is not None
+    o = inp.options
+    res = run_highs(again.milp, time_limit_s=left, mip_rel_gap=o.mip_rel_gap, seed=o.seed,
+                    start_idx=start_idx, start_val=start_val)
+    x = res.x
+    if x is None:
+        return model, run, dec
+    return again, replace(res, run_time_s=run.run_time_s + res.run_time_s), decode(again, x)
 
 
 def _milp_result(inp: StepInput, model: StepModel, run: MilpRun, dec: Decoded,
@@ -303,22 +352,23 @@ def _geometric_faces(inp: StepInput, pos: FloatArray, prefer: IntArray | None
         item_l.append(oi)
         face_l.append(local[best])
     if inp.d_sep > 0.0:
-        eye = np.vstack([np.eye(d), -np.eye(d)])
+        eye = box_faces(d)
         for j, other in enumerate(inp.others):
             q = other.positions
             n_seg = min(n, q.shape[0] - 1)
-            for k in range(n_seg):
-                b0 = eye @ q[k] + inp.d_sep
-                b1 = eye @ q[k + 1] + inp.d_sep
-                score = np.minimum(eye @ pos[k] - b0, eye @ pos[k + 1] - b1)
-                f = int(np.argmax(score))
-                ks.append(np.array([k]))
-                a_l.append(eye[f][None, :])
-                b0_l.append(b0[f:f + 1])
-                b1_l.append(b1[f:f + 1])
-                kind_l.append(np.array([KIND_UAV]))
-                item_l.append(np.array([j]))
-                face_l.append(np.array([f]))
+            if n_seg <= 0:
+                continue
+            b = box_offsets(q[:n_seg + 1], inp.d_sep)
+            own = pos[:n_seg + 1] @ eye.T
+            f = np.argmax(np.minimum(own[:-1] - b[:-1], own[1:] - b[1:]), axis=1)
+            k = np.arange(n_seg)
+            ks.append(k)
+            a_l.append(eye[f])
+            b0_l.append(b[k, f])
+            b1_l.append(b[k + 1, f])
+            kind_l.append(np.full(n_seg, KIND_UAV))
+            item_l.append(np.full(n_seg, j))
+            face_l.append(f)
     if not ks:
         e = np.zeros(0, dtype=np.int64)
         return CorridorFaces(e, np.zeros((0, d)), np.zeros(0), np.zeros(0)), (e, e, e, e)
@@ -340,8 +390,7 @@ def _best_per_owner(owner: IntArray, score: FloatArray, n: int) -> IntArray:
 
 
 def _timings(clock: Clock | None, t0: float | None, build_s: float | None,
-             milp_s: float | None, qp_s: float | None, time_limit_s: float | None
-             ) -> Timings:
+             milp_s: float | None, qp_s: float | None, time_limit_s: float | None) -> Timings:
     total = None
     if clock is not None and t0 is not None:
         total = clock() - t0
