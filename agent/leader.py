@@ -45,10 +45,26 @@ Decisions:
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
 
+from agent.trust import (
+    DEFAULT_LIMITS,
+    ObstacleGate,
+    Rejection,
+    RejectionCounter,
+    TrustLimits,
+    check_epoch,
+    check_obstacle,
+    check_stamp,
+    gossip_corroborated,
+    next_epoch,
+    rebuild_epoch,
+    trail_passes_near,
+    visit_radius_m,
+)
 from comms.messages import (
     AgentMode,
     AssignedWaypoint,
@@ -64,6 +80,12 @@ from comms.messages import (
 from planner.scenario import Scenario
 
 DEFAULT_LEADER_ID = "leader"
+TRAIL_STATES = 32
+"""States kept per UAV to check its visits against (3 s at 10 Hz)."""
+PENDING_VISIT_S = 2.0
+"""How long a visit report waits for a state of its UAV newer than it."""
+MAX_PENDING = 16
+"""Visit reports waiting per UAV, at most."""
 
 #: Modes in which an agent can be given waypoints.
 READY_MODES = frozenset(
@@ -112,6 +134,8 @@ class LeaderSettings:
     """Longest re-sending of the final command before the leader is done anyway (>= 0)."""
     keep_next_waypoint: bool = True
     """On reassignment each UAV keeps the waypoint it is flying to as its first."""
+    trust: TrustLimits = DEFAULT_LIMITS
+    """Bounds of the trust rules for what the UAVs' messages say (agent.trust)."""
 
     def __post_init__(self) -> None:
         positive = ("fleet_timeout_s", "stale_after_s", "republish_period_s",
@@ -188,6 +212,10 @@ class UavView:
     state_at: float | None = None
     fault_since: float | None = None
     """Leader's clock when the UAV began reporting a fault mode (None: not in one)."""
+    trail: deque[tuple[float, ...]] = field(default_factory=lambda: deque(maxlen=TRAIL_STATES))
+    """Positions of its latest states, oldest first: where its own states put it."""
+    pending: list[tuple[WaypointVisited, float]] = field(default_factory=list)
+    """Visit reports waiting for a state newer than them (with the leader's clock)."""
 
 
 @dataclass(frozen=True)
@@ -215,7 +243,17 @@ class LeaderCore:
         self.duplicate_visits: list[tuple[str, str]] = []
         """(waypoint id, UAV id) of every visit by a UAV other than the first visitor."""
         self.epoch = 0
-        self.max_seen_epoch = 0
+        self._seen_epochs: dict[str, int] = {}
+        self._first_epoch: int | None = None
+        self._issued: dict[int, dict[str, tuple[str, ...]]] = {}
+        """Routes of every epoch this leader issued."""
+        self._ever_held: dict[str, set[str]] = {}
+        """Waypoints each UAV held in some epoch of this leader."""
+        self._refused_visits: set[tuple[str, str]] = set()
+        self._gossip_reporters: dict[tuple[str, str], set[str]] = {}
+        self._obstacle_gate = ObstacleGate(settings.trust)
+        self.rejections = RejectionCounter(lambda line: self._log.append(line))
+        """Messages refused by the trust rules, by reason (and handler errors)."""
         self.fleet: tuple[str, ...] = ()
         self.dropped: set[str] = set()
         """UAVs dropped from the fleet as lost, or seen in a fault mode beyond the grace,
@@ -253,40 +291,102 @@ class LeaderCore:
             return
         view.token = alive
 
-    def on_state(self, state: UavState, now: float) -> None:
+    def _screen(self, epoch: int, stamp_ns: int, now_ns: int | None, what: str) -> bool:
+        """The epoch and stamp rules (agent.trust); False (counted) if refused. Before
+        its first epoch the leader takes any epoch up to the limit (a mission in progress
+        may be far along); `rebuild_epoch` then keeps one UAV from pushing it ahead."""
+        limits = self.settings.trust
+        reason = check_epoch(epoch, self.epoch if self.epoch > 0 else None, limits)
+        if reason is None and now_ns is not None:
+            reason = check_stamp(stamp_ns, now_ns, limits)
+        if reason is not None:
+            self.rejections.count(reason, what)
+            return False
+        return True
+
+    def on_state(self, state: UavState, now: float, now_ns: int | None = None) -> None:
+        """A UAV's state (`now_ns`: the leader's Unix clock, for the stamp rule)."""
         view = self.views.get(state.uav_id)
         if view is None:
             self._unknown(f"state of unknown UAV {state.uav_id!r}")
             return
+        if not self._screen(state.mission_epoch, state.stamp_ns, now_ns,
+                            f"state of {state.uav_id}, epoch {state.mission_epoch}"):
+            return
+        if len(state.position_enu_m) != self.scenario.dim:
+            self.rejections.count(Rejection.VISIT_FAR, f"state of {state.uav_id}: "
+                                  f"{len(state.position_enu_m)}D position")
+            return
         view.state = state
         view.state_at = now
+        view.trail.append(tuple(state.position_enu_m))
         if state.mode in FAULT_MODES:
             if view.fault_since is None:
                 view.fault_since = now
         else:
             view.fault_since = None
-        if state.mission_epoch > self.max_seen_epoch:
-            self.max_seen_epoch = state.mission_epoch
+        self._seen_epochs[state.uav_id] = max(self._seen_epochs.get(state.uav_id, 0),
+                                              state.mission_epoch)
         if state.mission_epoch > 0 and self._in_progress_since is None and self.epoch == 0:
             self._in_progress_since = now
         for waypoint_id in state.visited_waypoint_ids:
-            self._visit(waypoint_id, state.uav_id, state.mission_epoch, now)
+            self._own_record(waypoint_id, state, now)
+        self._recheck_pending(view, state, now)
         for uav_id, waypoint_id in visit_pairs(state.known_visits):
             if uav_id not in self.views:
                 self._unknown(f"known visit by unknown UAV {uav_id!r}")
                 continue
-            self._visit(waypoint_id, uav_id, None, now)
+            if uav_id != state.uav_id:
+                self._gossip(waypoint_id, uav_id, state.uav_id, now)
 
-    def on_visit(self, visit: WaypointVisited, now: float) -> None:
-        if visit.uav_id not in self.views:
+    def on_visit(self, visit: WaypointVisited, now: float, now_ns: int | None = None) -> None:
+        view = self.views.get(visit.uav_id)
+        if view is None:
             self._unknown(f"visit by unknown UAV {visit.uav_id!r}")
             return
-        self.max_seen_epoch = max(self.max_seen_epoch, visit.mission_epoch)
-        self._visit(visit.waypoint_id, visit.uav_id, visit.mission_epoch, now)
+        if not self._screen(visit.mission_epoch, visit.stamp_ns, now_ns,
+                            f"visit of {visit.waypoint_id} by {visit.uav_id}"):
+            return
+        if visit.waypoint_id not in self._positions:
+            self._unknown(f"visit of unknown waypoint {visit.waypoint_id!r}")
+            return
+        first = self.visits.get(visit.waypoint_id)
+        if first is not None and first.uav_id == visit.uav_id:
+            return  # known already
+        held = self._held(visit.uav_id, visit.waypoint_id, visit.mission_epoch)
+        if held is False or (held is None and not self._before_this_leader(visit.mission_epoch)):
+            self._refuse_visit(Rejection.VISIT_NOT_HELD, visit.waypoint_id, visit.uav_id,
+                               f"epoch {visit.mission_epoch}")
+            return
+        if self._near(view, visit.waypoint_id):
+            self._visit(visit.waypoint_id, visit.uav_id, visit.mission_epoch, now)
+        elif len(view.pending) < MAX_PENDING:
+            view.pending.append((visit, now))  # its state at the waypoint may come next
+        else:
+            self._refuse_visit(Rejection.VISIT_FAR, visit.waypoint_id, visit.uav_id,
+                               "too many visits waiting")
 
-    def on_obstacle(self, report: ObstacleDiscovered, now: float) -> None:
-        """A UAV discovered an obstacle: add it to the leader's map (idempotent by id)."""
+    def on_obstacle(self, report: ObstacleDiscovered, now: float,
+                    now_ns: int | None = None) -> None:
+        """A UAV discovered an obstacle: add it to the leader's map (idempotent by id),
+        within the caps and plausibility rules of agent.trust."""
         if report.obstacle_id in self.obstacles:
+            return
+        view = self.views.get(report.reporter_id)
+        if view is None:
+            self._unknown(f"obstacle report by unknown UAV {report.reporter_id!r}")
+            return
+        limits = self.settings.trust
+        reason = check_stamp(report.stamp_ns, now_ns, limits) if now_ns is not None else None
+        if reason is None:
+            reason = self._obstacle_gate.admit(report.reporter_id, report.obstacle_id, now)
+        if reason is None:
+            position = view.state.position_enu_m if view.state is not None else None
+            reason = check_obstacle(report, self.scenario.dim, position,
+                                    self.scenario.sensor_range, limits)
+        if reason is not None:
+            self.rejections.count(reason, f"obstacle {report.obstacle_id} from "
+                                          f"{report.reporter_id}")
             return
         self.obstacle_map_version += 1
         entry = ObstacleDiscovered(
@@ -316,6 +416,108 @@ class LeaderCore:
         self.unknown_reports += 1
         if self.unknown_reports == 1:
             self._log.append(f"ignoring {what} (not in the scenario); further ones counted")
+
+    # --- the visit rules (agent.trust) -----------------------------------------------
+
+    @property
+    def max_seen_epoch(self) -> int:
+        """The highest epoch the UAVs report, within the window of the lowest
+        (agent.trust.rebuild_epoch)."""
+        return rebuild_epoch(self._seen_epochs.values(), self.settings.trust)
+
+    @property
+    def _rebuilding(self) -> bool:
+        """Restarted, listening to a mission in progress before its first epoch."""
+        return self._in_progress_since is not None and self.epoch == 0
+
+    def _before_this_leader(self, epoch: int) -> bool:
+        """An epoch issued before this (restarted) leader started: it cannot say who
+        held what then."""
+        return self._in_progress_since is not None and \
+            (self._first_epoch is None or epoch < self._first_epoch)
+
+    def _held(self, uav_id: str, waypoint_id: str, epoch: int) -> bool | None:
+        """Whether `uav_id` held the waypoint in `epoch`; None for an epoch this leader
+        did not issue."""
+        routes = self._issued.get(epoch)
+        if routes is None:
+            return None
+        return waypoint_id in routes.get(uav_id, ())
+
+    def _near(self, view: UavView, waypoint_id: str) -> bool:
+        radius = visit_radius_m(self.scenario.planning.waypoint_tolerance, self.scenario.dim,
+                                self.settings.trust)
+        return trail_passes_near(tuple(view.trail), self._positions[waypoint_id], radius)
+
+    def _refuse_visit(self, reason: Rejection, waypoint_id: str, uav_id: str,
+                      detail: str) -> None:
+        if (waypoint_id, uav_id) in self._refused_visits:
+            return  # counted once: its states keep listing it
+        if len(self._refused_visits) < 65536:
+            self._refused_visits.add((waypoint_id, uav_id))
+        self.rejections.count(reason, f"visit of {waypoint_id} by {uav_id}: {detail}")
+
+    def _own_record(self, waypoint_id: str, state: UavState, now: float) -> None:
+        """A waypoint in a UAV's own list of visits: counts when the UAV held it in an
+        epoch of this leader and its states passed near it, or, restarted, when it was
+        visited before this leader (the UAV's own record is all there is)."""
+        uav_id = state.uav_id
+        if waypoint_id not in self._positions:
+            self._unknown(f"visit of unknown waypoint {waypoint_id!r}")
+            return
+        first = self.visits.get(waypoint_id)
+        if first is not None and first.uav_id == uav_id:
+            return
+        if waypoint_id in self._ever_held.get(uav_id, ()):
+            if self._near(self.views[uav_id], waypoint_id):
+                self._visit(waypoint_id, uav_id, state.mission_epoch, now)
+            elif not any(v.waypoint_id == waypoint_id for v, _ in self.views[uav_id].pending):
+                self._refuse_visit(Rejection.VISIT_FAR, waypoint_id, uav_id, "own record")
+        elif self._rebuilding:
+            self._visit(waypoint_id, uav_id, state.mission_epoch, now)
+        else:
+            self._refuse_visit(Rejection.VISIT_NOT_HELD, waypoint_id, uav_id, "own record")
+
+    def _recheck_pending(self, view: UavView, state: UavState, now: float) -> None:
+        keep: list[tuple[WaypointVisited, float]] = []
+        for visit, since in view.pending:
+            if self._near(view, visit.waypoint_id):
+                self._visit(visit.waypoint_id, visit.uav_id, visit.mission_epoch, now)
+            elif state.stamp_ns > visit.stamp_ns or now - since > PENDING_VISIT_S:
+                self._refuse_visit(Rejection.VISIT_FAR, visit.waypoint_id, visit.uav_id,
+                                   "its states do not pass near the waypoint")
+            else:
+                keep.append((visit, since))
+        view.pending = keep
+
+    def _gossip(self, waypoint_id: str, uav_id: str, reporter_id: str, now: float) -> None:
+        """A visit of `uav_id` known to `reporter_id`: noted while a restarted leader
+        listens, weighed when it has listened (`_settle_gossip`)."""
+        if not self._rebuilding or waypoint_id in self.visits \
+                or waypoint_id not in self._positions:
+            return
+        reporters = self._gossip_reporters.setdefault((uav_id, waypoint_id), set())
+        if len(reporters) < 64:
+            reporters.add(reporter_id)
+
+    def _settle_gossip(self, now: float) -> None:
+        """Fill the gaps of a restarted leader from second-hand visits: only of a UAV not
+        heard from itself (its own record rules otherwise), when corroborated
+        (agent.trust.gossip_corroborated), and never the last unvisited waypoint."""
+        claims, self._gossip_reporters = self._gossip_reporters, {}
+        for (uav_id, waypoint_id), reporters in claims.items():
+            if waypoint_id in self.visits or self.views[uav_id].state is not None:
+                continue
+            present = sum(1 for u, v in self.views.items()
+                          if u != uav_id and v.token and v.state is not None)
+            if not gossip_corroborated(reporters, present):
+                self._refuse_visit(Rejection.GOSSIP_UNCORROBORATED, waypoint_id, uav_id,
+                                   f"only {', '.join(sorted(reporters))} say so")
+            elif len(self.unvisited) <= 1:
+                self._refuse_visit(Rejection.GOSSIP_UNCORROBORATED, waypoint_id, uav_id,
+                                   "second-hand visits never complete the mission")
+            else:
+                self._visit(waypoint_id, uav_id, None, now)
 
     def _visit(self, waypoint_id: str, uav_id: str, epoch: int | None, now: float) -> None:
         if waypoint_id not in self._positions:
@@ -395,6 +597,11 @@ class LeaderCore:
         out.done = self.phase is Phase.DONE
         return out
 
+    def take_log(self) -> list[str]:
+        """The lines logged since the last tick (for a runtime whose tick failed)."""
+        lines, self._log = self._log, []
+        return lines
+
     def _note_faults(self, now: float) -> None:
         """A UAV whose fault outlasted the grace stands by when it recovers, also one that
         this leader never assigned (restarted, it did not see the UAV's route)."""
@@ -408,6 +615,7 @@ class LeaderCore:
         if self._in_progress_since is not None:
             if now - self._in_progress_since < self.settings.rebuild_window_s:
                 return
+            self._settle_gossip(now)
             if self.complete:
                 self.joined_in_progress = True
                 self._log.append("joined a mission in progress with every waypoint visited")
@@ -487,7 +695,7 @@ class LeaderCore:
         self.phase = Phase.FINISHING
         command = self.settings.final_command
         targets = tuple(u for u, v in self.views.items() if v.token)
-        self.epoch = max(self.epoch, self.max_seen_epoch) + 1
+        self._new_epoch({})
         self.fleet = ()
         self.routes = {}
         self.current = {u: self._assignment(u, command, (), stamp_ns) for u in targets}
@@ -553,7 +761,7 @@ class LeaderCore:
     ) -> None:
         """Make `routes` the current assignment under a new epoch; UAVs that are not in it
         but have a token are told to hold."""
-        self.epoch = max(self.epoch, self.max_seen_epoch) + 1
+        self._new_epoch(routes)
         self.dropped = (self.dropped | {u for u in self.fleet if u not in routes}) - set(routes)
         self.fleet = tuple(routes)
         self.routes = dict(routes)
@@ -569,6 +777,18 @@ class LeaderCore:
         self._log.append(f"epoch {self.epoch} ({reason}): {text}"
                          + (f"; hold: {', '.join(held)}" if held else ""))
         self._last_publish = None  # publish at once
+
+    def _new_epoch(self, routes: Mapping[str, tuple[str, ...]]) -> None:
+        """The next epoch (checked arithmetic: agent.trust.next_epoch), and who holds what
+        in it."""
+        self.epoch = next_epoch(self.epoch, self.max_seen_epoch)
+        if self._first_epoch is None:
+            self._first_epoch = self.epoch
+        if len(self._issued) >= 4096:
+            self._issued.pop(min(self._issued))
+        self._issued[self.epoch] = dict(routes)
+        for u, r in routes.items():
+            self._ever_held.setdefault(u, set()).update(r)
 
     def _assignment(
         self, uav_id: str, command: Command, route: Sequence[str], stamp_ns: int
@@ -631,6 +851,7 @@ class LeaderCore:
             obstacle_map_version=self.obstacle_map_version,
             unknown_reports=self.unknown_reports,
             started_at=self.started_at,
+            rejected=self.rejections.by_reason(),
         )
 
 
@@ -650,6 +871,8 @@ class LeaderSummary:
     obstacle_map_version: int
     unknown_reports: int
     started_at: float
+    rejected: Mapping[str, int] = field(default_factory=dict)
+    """Messages refused by the trust rules (and handler errors), by reason."""
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -665,6 +888,7 @@ class LeaderSummary:
             "mission_time_s": self.mission_time_s,
             "obstacle_map_version": self.obstacle_map_version,
             "unknown_reports": self.unknown_reports,
+            "rejected": dict(self.rejected),
         }
 
 

@@ -3,6 +3,10 @@
 Subscriptions (states, visits, obstacle reports) and the liveliness watch feed the core
 on the event loop's thread; `tick` runs every `tick_s` and right after every event that
 may need an answer; task assignments are solved in a worker thread.
+
+No message can end the leader: every handler is wrapped (agent.trust.guarded), a tick
+or a publication that raises is counted as `handler_error` and logged once per reason,
+and the loop goes on.
 """
 
 from __future__ import annotations
@@ -14,10 +18,12 @@ from collections.abc import Callable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
-from agent.leader import AssignRequest, LeaderCore, LeaderSettings, LeaderSummary
+from agent.leader import AssignRequest, LeaderCore, LeaderSettings, LeaderSummary, Outbox
 from agent.leader_routes import solve_request
+from agent.trust import Rejection, guarded
 from comms.keys import KeyKind
-from comms.messages import ObstacleDiscovered, UavState, WaypointVisited
+from comms.messages import Message, ObstacleDiscovered, UavState, WaypointVisited
+from comms.session import CommsError
 from planner.scenario import Scenario
 
 if TYPE_CHECKING:
@@ -53,18 +59,20 @@ async def run_leader(
     wake = asyncio.Event()
     last_dropped = 0
 
+    rejections = core.rejections
+
     def on_state(received: Received) -> None:
         if isinstance(received.message, UavState):
-            core.on_state(received.message, clock())
+            core.on_state(received.message, clock(), time.time_ns())
 
     def on_visit(received: Received) -> None:
         if isinstance(received.message, WaypointVisited):
-            core.on_visit(received.message, clock())
+            core.on_visit(received.message, clock(), time.time_ns())
             wake.set()
 
     def on_obstacle(received: Received) -> None:
         if isinstance(received.message, ObstacleDiscovered):
-            core.on_obstacle(received.message, clock())
+            core.on_obstacle(received.message, clock(), time.time_ns())
 
     def on_token(event: LivelinessEvent) -> None:
         if event.uav_id is not None:
@@ -72,17 +80,28 @@ async def run_leader(
             wake.set()
 
     async def solve(request: AssignRequest) -> None:
-        routes, error = await asyncio.to_thread(
-            solve_request, scenario, request, dict(core.obstacles))
+        try:
+            routes, error = await asyncio.to_thread(
+                solve_request, scenario, request, dict(core.obstacles))
+        except Exception as exc:  # the next tick asks again
+            rejections.count(Rejection.HANDLER_ERROR, f"solve: {type(exc).__name__}: {exc}")
+            routes, error = {}, f"{type(exc).__name__}"
         core.on_routes(request, routes, clock(), error)
         wake.set()
 
+    def publish(message: Message, key: str | None = None) -> None:
+        try:
+            session.publish(message, key=key)
+        except (CommsError, ValueError) as exc:
+            rejections.count(Rejection.HANDLER_ERROR, f"publish: {exc}"[:200])
+
     token = session.announce_leader()
     handles = [
-        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), on_state),
-        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), on_visit),
-        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), on_obstacle),
-        session.watch_liveliness(on_token, pattern=keys.alive_uavs()),
+        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), guarded(on_state, rejections)),
+        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), guarded(on_visit, rejections)),
+        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE),
+                          guarded(on_obstacle, rejections)),
+        session.watch_liveliness(guarded(on_token, rejections), pattern=keys.alive_uavs()),
     ]
     log(f"swarm {session.swarm}, scenario {scenario.name}: {len(scenario.vehicles)} UAVs, "
         f"{len(scenario.waypoints)} waypoints; leader id {settings.leader_id}; "
@@ -90,13 +109,18 @@ async def run_leader(
     try:
         async with asyncio.TaskGroup() as tasks:
             while True:
-                out = core.tick(clock(), time.time_ns())
+                try:
+                    out = core.tick(clock(), time.time_ns())
+                except Exception as exc:  # a bug a message provoked: count it, go on
+                    rejections.count(Rejection.HANDLER_ERROR,
+                                     f"tick: {type(exc).__name__}: {exc}"[:200])
+                    out = Outbox(log=core.take_log())
                 for line in out.log:
                     log(line)
                 for assignment in out.assignments:
-                    session.publish(assignment)
+                    publish(assignment)
                 for obstacle in out.obstacles:
-                    session.publish(obstacle, key=keys.obstacle_map())
+                    publish(obstacle, keys.obstacle_map())
                 if out.request is not None:
                     tasks.create_task(solve(out.request))
                 dropped = session.decoder.dropped

@@ -83,6 +83,20 @@ def visit(uav: str, wp: str, epoch: int = 1) -> WaypointVisited:
                            position_enu_m=POS[wp])
 
 
+def arrive(d: Driver, uav: str, wp: str, epoch: int | None = None) -> None:
+    """`uav`'s state at `wp`, then its visit report (the trust rules want both)."""
+    epoch = d.core.epoch if epoch is None else epoch
+    d.core.on_state(state(uav, epoch=epoch, mode=AgentMode.FLYING, position=POS[wp]), d.now)
+    d.core.on_visit(visit(uav, wp, epoch), d.now)
+
+
+def fly_route(d: Driver, uav: str, route: Sequence[str], epoch: int) -> None:
+    """States of `uav` at each waypoint of `route` in turn, each listing those so far."""
+    for i, w in enumerate(route):
+        d.core.on_state(state(uav, epoch=epoch, mode=AgentMode.FLYING, position=POS[w],
+                              visited=route[: i + 1]), d.now)
+
+
 class Driver:
     """Runs a core: solves its requests synchronously, keeps what it published."""
 
@@ -262,38 +276,62 @@ def test_visits_known_from_states_alone() -> None:
     d, out = started()
     routes = routes_of(out.assignments)
     for u, route in routes.items():
-        d.core.on_state(state(u, epoch=1, mode=AgentMode.FLYING, visited=route), d.now)
+        fly_route(d, u, route, 1)
     assert d.core.complete
     assert {w: v.uav_id for w, v in d.core.visits.items()} == \
         {w: u for u, r in routes.items() for w in r}
 
 
+def crossed(d: Driver, routes: Mapping[str, Sequence[str]]) -> tuple[str, str, str]:
+    """A reassignment crossing a visit: the UAV with the longest route is lost (token
+    gone) and its last waypoint goes to another; (waypoint, old holder, new holder)."""
+    owner = max(routes, key=lambda u: len(routes[u]))
+    w = routes[owner][-1]
+    d.core.on_token(owner, False, d.now)
+    d.refresh()
+    new = routes_of(d.tick().assignments)
+    holder = next(u for u, r in new.items() if w in r)
+    d.core.on_token(owner, True, d.now)
+    return w, owner, holder
+
+
 def test_a_second_uav_visiting_a_waypoint_is_reported() -> None:
     d, out = started()
-    routes = routes_of(out.assignments)
-    owner = next(u for u, r in routes.items() if r)
-    other = next(u for u in UAVS if u != owner)
-    w = routes[owner][0]
-    d.core.on_visit(visit(owner, w), d.now)
-    d.core.on_visit(visit(other, w), d.now)
-    assert d.core.duplicate_visits == [(w, other)]
+    w, owner, holder = crossed(d, routes_of(out.assignments))
+    arrive(d, owner, w, epoch=1)  # it held w in epoch 1
+    arrive(d, holder, w, epoch=2)  # and the other in epoch 2
+    assert d.core.duplicate_visits == [(w, holder)]
     assert d.core.visits[w].uav_id == owner
 
 
 def test_visit_by_another_uav_strikes_the_waypoint_from_its_assignee() -> None:
     d, out = started()
-    routes = routes_of(out.assignments)
-    owner = max(routes, key=lambda u: len(routes[u]))
-    other = next(u for u in UAVS if u != owner)
-    w = routes[owner][-1]
-    d.core.on_visit(visit(other, w), d.now)
+    w, owner, holder = crossed(d, routes_of(out.assignments))
+    before = dict(d.core.routes)
+    arrive(d, owner, w, epoch=1)  # a report that crossed the reassignment
     d.refresh()
     new = d.tick()
     assert new.request is None  # no new solve, only the route trimmed
     new_routes = routes_of(new.assignments)
-    assert {a.mission_epoch for a in new.assignments} == {2}
-    assert new_routes[owner] == routes[owner][:-1]
-    assert all(new_routes[u] == routes[u] for u in routes if u != owner)
+    assert {a.mission_epoch for a in new.assignments} == {3}
+    assert new_routes[holder] == tuple(x for x in before[holder] if x != w)
+    assert all(new_routes[u] == before[u] for u in before if u != holder)
+
+
+def test_a_visit_of_a_waypoint_held_by_another_is_refused() -> None:
+    d, out = started()
+    routes = routes_of(out.assignments)
+    owner = next(u for u, r in routes.items() if r)
+    other = next(u for u in UAVS if u != owner)
+    w = routes[owner][0]
+    arrive(d, other, w)
+    assert w not in d.core.visits
+    assert d.core.rejections.by_reason() == {"visit_not_held": 1}
+    # ... and its own claim from afar, in its states, is refused too (counted once)
+    d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
+    d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
+    assert w not in d.core.visits
+    assert d.core.rejections.by_reason() == {"visit_not_held": 1, "visit_far": 1}
 
 
 # --- losses -----------------------------------------------------------------------------
@@ -304,7 +342,7 @@ def test_token_loss_reassigns_the_unvisited_waypoints_among_the_rest() -> None:
     routes = routes_of(out.assignments)
     lost = max(routes, key=lambda u: len(routes[u]))
     done_wp = routes[lost][0]
-    d.core.on_visit(visit(lost, done_wp), d.now)
+    arrive(d, lost, done_wp)
     d.core.on_token(lost, False, d.now)
     d.refresh()
     new = d.tick()
@@ -353,7 +391,7 @@ def test_a_uav_holding_for_a_fault_beyond_the_grace_is_lost_for_tasking(
     routes = routes_of(out.assignments)
     victim = max(routes, key=lambda u: len(routes[u]))
     done_wp = routes[victim][0]
-    d.core.on_visit(visit(victim, done_wp), d.now)
+    arrive(d, victim, done_wp)
     healthy = [u for u in UAVS if u != victim]
     # The agent is alive and keeps publishing its state, in the fault mode.
     for _ in range(19):
@@ -542,8 +580,7 @@ def test_restarted_leader_rebuilds_from_states() -> None:
     assert any("mission in progress" in line for line in d.log)
     assert d.core.joined_in_progress
     for u, route in routes_of(out.assignments).items():
-        d.core.on_state(state(u, epoch=4, mode=AgentMode.HOLDING, visited=visited[u] + route),
-                        d.now)
+        fly_route(d, u, visited[u] + route, 4)
     d.tick()
     assert d.core.complete and d.core.mission_time_s() is None  # it did not see the start
 
@@ -557,7 +594,7 @@ def test_restarted_leader_learns_the_visits_of_a_dead_uav_from_a_live_one() -> N
                           known=known), d.now)
     d.core.on_token("u2", True, d.now)
     d.core.on_state(state("u2", epoch=3, mode=AgentMode.FLYING, visited=("w3",),
-                          known={"u2": ("w3",)}), d.now)
+                          known={"u2": ("w3",), "u3": ("w5",)}), d.now)
     for _ in range(12):
         d.refresh(["u1", "u2"])
         d.tick()
@@ -572,13 +609,42 @@ def test_restarted_leader_learns_the_visits_of_a_dead_uav_from_a_live_one() -> N
         {("u1", "w1"), ("u2", "w3"), ("u3", "w5")}
 
 
+def test_one_uav_alone_cannot_make_up_the_visits_of_a_dead_one() -> None:
+    """Second-hand visits need every other present UAV (up to two) to agree, and never
+    complete the mission: u1 claims that the dead u3 visited everything."""
+    d = Driver(LeaderSettings(rebuild_window_s=1.0))
+    d.core.on_token("u1", True, d.now)
+    d.core.on_state(state("u1", epoch=3, mode=AgentMode.FLYING,
+                          known={"u3": tuple(POS)}), d.now)
+    d.core.on_token("u2", True, d.now)
+    d.core.on_state(state("u2", epoch=3, mode=AgentMode.FLYING), d.now)
+    for _ in range(12):
+        d.refresh(["u1", "u2"])
+        d.tick()
+    assert d.core.visits == {} and not d.core.complete
+    assert d.core.rejections.by_reason() == {"gossip_uncorroborated": len(POS)}
+    assert set(d.requests[0].waypoint_ids) == set(POS)
+
+
+def test_second_hand_visits_never_complete_the_mission() -> None:
+    d = Driver(LeaderSettings(rebuild_window_s=1.0))
+    d.core.on_token("u1", True, d.now)
+    d.core.on_state(state("u1", epoch=3, mode=AgentMode.HOLDING, visited=("w1", "w2"),
+                          known={"u3": ("w3", "w4", "w5", "w6")}), d.now)
+    for _ in range(12):
+        d.refresh(["u1"])
+        d.tick()
+    assert not d.core.complete and len(d.core.visits) == 5  # one left to fly first hand
+    assert d.core.rejections.by_reason() == {"gossip_uncorroborated": 1}
+
+
 def test_assignments_carry_the_known_visits_and_their_resends_catch_up() -> None:
     d, out = started()
     assert all(a.known_visits == () for a in out.assignments)
     routes = routes_of(out.assignments)
     owner = next(u for u, r in routes.items() if r)
     w = routes[owner][0]
-    d.core.on_visit(visit(owner, w), d.now)
+    arrive(d, owner, w)
     d.refresh()
     again = d.tick(1.1).assignments
     assert again and {a.mission_epoch for a in again} == {1}
@@ -592,7 +658,7 @@ def test_a_visit_known_second_hand_then_first_hand_is_one_visit() -> None:
     other = next(u for u in UAVS if u != owner)
     w = routes[owner][0]
     d.core.on_state(state(other, epoch=1, mode=AgentMode.FLYING, known={owner: (w,)}), d.now)
-    d.core.on_visit(visit(owner, w), d.now)
+    arrive(d, owner, w)
     d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
     assert d.core.duplicate_visits == [] and d.core.visits[w].uav_id == owner
     d.core.on_state(state(other, epoch=1, mode=AgentMode.FLYING, known={"stranger": (w,)}),
@@ -662,7 +728,7 @@ def test_unknown_uavs_and_waypoints_are_ignored_and_counted() -> None:
     d.core.on_visit(WaypointVisited(uav_id="u1", waypoint_id="nowhere", mission_epoch=1,
                                     stamp_ns=0, position_enu_m=(0.0, 0.0)), d.now)
     assert d.core.unknown_reports == 3
-    assert "w1" not in d.core.visits and d.core.max_seen_epoch == 1
+    assert "w1" not in d.core.visits and d.core.max_seen_epoch < 9
 
 
 @pytest.mark.parametrize("kwargs", [

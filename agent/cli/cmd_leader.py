@@ -112,5 +112,8 @@ def run(args: argparse.Namespace) -> int:
     log(f"summary: {len(summary.visited)}/{summary.waypoints} waypoints visited, "
         f"{len(summary.epochs)} epochs, mission time {time_text}, "
         f"{result.dropped_messages} malformed messages dropped, "
-        f"{len(summary.duplicate_visits)} duplicate visits")
+        f"{sum(summary.rejected.values())} refused by the trust rules"
+        + (f" ({', '.join(f'{k} {v}' for k, v in summary.rejected.items())})"
+           if summary.rejected else "")
+        + f", {len(summary.duplicate_visits)} duplicate visits")
     return 0 if result.completed else EXIT_INCOMPLETE
