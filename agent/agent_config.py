@@ -9,6 +9,7 @@ code 2 on the command line). Relative paths are relative to the config file.
     mavlink_url: udpin://127.0.0.1:14540  # MAVSDK connection URL of the autopilot
     zenoh: zenoh-peer.json5               # zenoh config file, or an inline mapping
     swarm: demo                           # swarm name: keys live under skein/<swarm>/
+    leader_id: leader                     # optional: assignments only from this leader id
     recording: out/uav1.mcap              # optional: record every solve (MCAP)
     time_scale: 1.0                       # optional: the vehicle runs this much faster
     takeoff: true                         # optional: arm and take off at start
@@ -68,6 +69,8 @@ class AgentConfig:
     mavlink_url: str
     zenoh: Path | Mapping[str, Any]
     swarm: str
+    leader_id: str = "leader"
+    """Assignments are followed only from this leader id (agent.trust)."""
     recording: Path | None = None
     time_scale: float = 1.0
     takeoff: bool = True
@@ -155,6 +158,7 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
         raise AgentConfigError("mavlink_url", "missing required field (or give --mavlink-url)")
     zenoh = _zenoh(top, base_dir)
     swarm = top.get("swarm", _identifier)
+    leader_id = top.get("leader_id", _identifier, "leader")
     recording = top.get("recording", _optional(_path(base_dir)), None)
     time_scale = _in_range(positive(top.get("time_scale", as_float, 1.0), "time_scale"),
                            "time_scale", 1e-3, MAX_TIME_SCALE)
@@ -176,7 +180,7 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     top.done()
     return AgentConfig(
         uav_id=str(file_uav), scenario=scenario, mavlink_url=str(url), zenoh=zenoh, swarm=swarm,
-        recording=recording, time_scale=time_scale, takeoff=takeoff,
+        leader_id=leader_id, recording=recording, time_scale=time_scale, takeoff=takeoff,
         takeoff_altitude_m=takeoff_alt, budget_s=budget, setpoint_rate_hz=sp_rate,
         state_rate_hz=st_rate, link_timeout_s=link_timeout, connect_timeout_s=connect_timeout,
     )

@@ -22,6 +22,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.trust import RejectionCounter, check_stamp
 from comms.messages import AgentMode, PlannedHorizon, UavState
 from planner.horizon import OtherPlan
 from planner.navigator import resample_plan
@@ -45,8 +46,10 @@ class _Peer:
 class PeerTable:
     """Latest plan and state of every other UAV (fed on the event loop)."""
 
-    def __init__(self, own_id: str, dim: int, stale_s: float = 3.0) -> None:
+    def __init__(self, own_id: str, dim: int, stale_s: float = 3.0,
+                 rejections: RejectionCounter | None = None) -> None:
         self.own_id = own_id
+        self.rejections = rejections if rejections is not None else RejectionCounter()
         self.dim = dim
         self.stale_s = stale_s
         self._peers: dict[str, _Peer] = {}
@@ -60,6 +63,9 @@ class PeerTable:
         if plan.uav_id == self.own_id or len(plan.points[0].position_enu_m) != self.dim:
             self.ignored += plan.uav_id != self.own_id
             return False
+        if (refused := check_stamp(plan.stamp_ns, round(rx_s * 1e9))) is not None:
+            self.rejections.count(refused, f"plan of {plan.uav_id}")  # it would hide later ones
+            return False
         peer = self._peers.setdefault(plan.uav_id, _Peer())
         if peer.plan is not None and plan.stamp_ns < peer.plan.stamp_ns:
             return False
@@ -70,11 +76,19 @@ class PeerTable:
         if state.uav_id == self.own_id or len(state.position_enu_m) != self.dim:
             self.ignored += state.uav_id != self.own_id
             return False
+        if (refused := check_stamp(state.stamp_ns, round(rx_s * 1e9))) is not None:
+            self.rejections.count(refused, f"state of {state.uav_id}")
+            return False
         peer = self._peers.setdefault(state.uav_id, _Peer())
         if peer.state is not None and state.stamp_ns < peer.state.stamp_ns:
             return False
         peer.state, peer.state_rx_s = state, rx_s
         return True
+
+    def position_of(self, uav_id: str) -> tuple[float, ...] | None:
+        """Where a peer's latest state puts it (None if none is held)."""
+        peer = self._peers.get(uav_id)
+        return None if peer is None or peer.state is None else peer.state.position_enu_m
 
     def forget_stale(self, now_s: float) -> list[str]:
         """Drop peers heard of neither way for `stale_s` (receive clock); their ids."""

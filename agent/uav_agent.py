@@ -61,6 +61,7 @@ from agent.planning_worker import PlanJob, PlanningWorker, PlanOutcome
 from agent.route import AssignmentOutcome, RouteState
 from agent.sdnotify import SdNotifier
 from agent.setpoint_stream import GapMeter, PlanTrack, compose_setpoint, sanitise_velocity
+from agent.trust import ObstacleGate, RejectionCounter, check_assignment, check_obstacle, guarded
 from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError, VehicleTelemetry
 from agent.visit_book import VisitBook
 from comms.codec import DropReason
@@ -73,6 +74,7 @@ from comms.messages import (
     ObstacleDiscovered,
     PlannedHorizon,
     PlanStatus,
+    RejectionCount,
     UavState,
     WaypointVisited,
 )
@@ -171,7 +173,9 @@ class UavAgent:
                                   v.descent_max if self.dim == 3 else None)
         self.route = RouteState(self.uav_id, {w.id: w.position for w in scenario.waypoints},
                                 scenario.planning.waypoint_tolerance)
-        self.peers = PeerTable(self.uav_id, self.dim, stale_s=max(3.0, 3 * self.dt_wall_s))
+        self.rejections = RejectionCounter()  # trust rules (agent.trust), by reason
+        self.peers = PeerTable(self.uav_id, self.dim, stale_s=max(3.0, 3 * self.dt_wall_s),
+                               rejections=self.rejections)
         self.known_visits = VisitBook((v.id for v in scenario.vehicles),
                                       (w.id for w in scenario.waypoints))
         enlarged = scenario.enlarged_obstacles()
@@ -179,6 +183,7 @@ class UavAgent:
         self._unknown = [o for o in enlarged if not o.known]
         self._known_ids = {o.id for o in enlarged if o.known}
         self._pending_obstacles: list[Polytope] = []
+        self._obstacle_gate = ObstacleGate()
         self._reported: list[str] = []
         self.worker: PlanningWorker | None = None
         self.session: SwarmSession | None = None
@@ -361,13 +366,13 @@ class UavAgent:
     # ---- zenoh -----------------------------------------------------------------------
 
     def _subscribe(self, session: SwarmSession) -> None:
-        keys = session.keys
-        session.subscribe(keys.assignment(self.uav_id), self._on_assignment)
-        session.subscribe(keys.obstacle_map(), self._on_obstacle)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), self._on_obstacle)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), self._on_plan)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), self._on_state)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), self._on_visit)
+        keys, safe = session.keys, self.rejections  # no message can end the agent
+        session.subscribe(keys.assignment(self.uav_id), guarded(self._on_assignment, safe))
+        session.subscribe(keys.obstacle_map(), guarded(self._on_obstacle, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), guarded(self._on_obstacle, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), guarded(self._on_plan, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), guarded(self._on_state, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), guarded(self._on_visit, safe))
 
     def _publish(self, message: Any) -> None:
         if self.session is None:
@@ -385,6 +390,12 @@ class UavAgent:
         self._received(rx)
         msg = rx.message
         if not isinstance(msg, Assignment):
+            return
+        if (refused := check_assignment(msg, leader_id=self.config.leader_id, current_epoch=(
+                self.route.epoch if self.route.has_assignment else None),
+                now_ns=time.time_ns())) is not None:
+            self.rejections.count(refused, f"assignment epoch {msg.mission_epoch} "
+                                           f"from {msg.leader_id}")
             return
         if msg.uav_id == self.uav_id:
             self.known_visits.note_assignment(msg)  # whatever its epoch: visits are facts
@@ -415,6 +426,12 @@ class UavAgent:
         self._received(rx)
         if msg.obstacle_id in self._known_ids:
             return
+        if msg.reporter_id != self.config.leader_id and (refused := (
+                self._obstacle_gate.admit(msg.reporter_id, msg.obstacle_id, time.monotonic())
+                or check_obstacle(msg, self.dim, self.peers.position_of(msg.reporter_id),
+                                  self.scenario.sensor_range))) is not None:
+            self.rejections.count(refused, f"obstacle {msg.obstacle_id} from {msg.reporter_id}")
+            return
         try:
             obstacle = polytope_of(msg, self.dim, self.scenario.safety_margin,
                                    self._scenario_obstacles)
@@ -435,7 +452,9 @@ class UavAgent:
         # used of them is in its record (the others' positions).
         if isinstance(rx.message, UavState) and rx.message.uav_id != self.uav_id:
             self.peers.add_state(rx.message, time.time())
-            self.known_visits.note_state(rx.message)
+            # first hand only: a peer's known visits are not relayed (agent.trust)
+            self.known_visits.note_all((rx.message.uav_id, w)
+                                       for w in rx.message.visited_waypoint_ids)
 
     def _on_visit(self, rx: Received) -> None:
         # Not recorded either: a visit report changes no solve, only what this agent's
@@ -844,7 +863,9 @@ class UavAgent:
             max_solve_s=capped(self._max_solve), max_setpoint_gap_s=capped(self._gap.max_gap_s),
             fallback_count=self._fallbacks, consecutive_overruns=self._consecutive_overruns,
             dropped_message_count=self.session.decoder.dropped if self.session else 0,
-            detail=detail)
+            detail=detail, rejected_by_reason=tuple(
+                RejectionCount(reason=r, count=n)
+                for r, n in self.rejections.by_reason().items()))
         self._publish(status)
         line = f"{self.mode.value}, epoch {self.route.epoch}, " \
                f"{len(self.route.remaining)} waypoints left" + (f": {detail}" if detail else "")

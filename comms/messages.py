@@ -22,7 +22,8 @@ Versions: the codec reads exactly the version of each type that it writes, so pe
 one swarm run one protocol version; a peer of another version has its messages dropped
 and counted as `bad_version` (never misread). Version 2 of UavState and Assignment adds
 `known_visits` (every visit the sender knows of, by visiting UAV), and version 2 of
-UavState and AgentStatus adds the mode `stalled`; the other types are at version 1.
+UavState and AgentStatus adds the mode `stalled`, version 3 of AgentStatus
+`rejected_by_reason`; the other types are at version 1.
 """
 
 from __future__ import annotations
@@ -472,13 +473,24 @@ class ObstacleDiscovered(Message):
 
 # --- agent status -------------------------------------------------------------------
 
+#: Most reasons one status lists its refusals under.
+MAX_REASONS = 64
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class RejectionCount(Record):
+    """How many messages an agent refused for one reason (agent.trust.Rejection)."""
+
+    reason: str = field(metadata=meta(Str(), "why: a reason of agent.trust, e.g. not_leader"))
+    count: int = field(metadata=meta(Int(), "messages refused for it so far"))
+
 
 @dataclass(frozen=True, kw_only=True, slots=True)
 class AgentStatus(Message):
     """An agent's health and counters, published at about 1 Hz."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.AgentStatus"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
 
     uav_id: str = field(metadata=meta(Str(), "UAV id"))
     stamp_ns: int = _stamp()
@@ -520,6 +532,16 @@ class AgentStatus(Message):
             Str(id_rule=False, max_length=256), "free text on the current mode; empty when none"
         )
     )
+    rejected_by_reason: tuple[RejectionCount, ...] = field(
+        default=(),
+        metadata=meta(
+            Array(Nested(RejectionCount), max_items=MAX_REASONS),
+            "well-formed messages refused by the trust rules (and handler errors), by reason",
+        ),
+    )
+
+    def check_semantics(self) -> None:
+        unique([r.reason for r in self.rejected_by_reason], "rejected_by_reason", "reason")
 
 
 #: Every top-level message type by schema name: the codec's and the recorder's registry.
@@ -561,6 +583,7 @@ __all__ = [
     "PlanStatus",
     "PlannedHorizon",
     "PolytopeGeometry",
+    "RejectionCount",
     "UavState",
     "UavVisits",
     "WaypointVisited",

@@ -115,9 +115,9 @@ def status() -> AgentStatus:
 def test_a_peer_of_the_previous_version_is_dropped_as_bad_version(
         message: UavState | Assignment | AgentStatus) -> None:
     """Version 1 peers (without known visits, or the stalled mode) are not misread."""
-    assert message.SCHEMA_VERSION == 2
+    assert message.SCHEMA_VERSION >= 2
     doc = json.loads(encode(message))
-    doc["version"] = 1
+    doc["version"] = message.SCHEMA_VERSION - 1
     doc.pop("known_visits", None)
     decoder = Decoder(swarm="demo")
     key = SwarmKeys("demo").for_message(message)
