@@ -6,7 +6,12 @@ UAV (CN = its UAV id) may only:
 
 - write (put, delete, liveliness token) its own keys: `uav/<id>/*`, `alive/uav/<id>`;
 - subscribe to and receive its own assignment, the leader's obstacle map, every UAV's
-  plan (for deconfliction) and the swarm's liveliness tokens.
+  plan and state (deconfliction: a UAV that holds publishes no plan, only its state),
+  visit reports (what a restarted leader learns from the agents) and obstacle reports,
+  and the swarm's liveliness tokens. Not the others' assignments or statuses.
+
+A monitor (CN `monitor_cn`, e.g. the `skein swarm` display) may read everything and
+write nothing.
 
 zenoh checks a declaration against the rules by inclusion, so subscription patterns
 must be exactly as narrow as the rules (a UAV subscribing to `skein/<swarm>/**` is
@@ -44,6 +49,9 @@ def uav_readable_keys(keys: SwarmKeys, uav_id: str) -> list[str]:
         keys.assignment(uav_id),
         keys.obstacle_map(),
         keys.all_uavs(KeyKind.UAV_PLAN),
+        keys.all_uavs(KeyKind.UAV_STATE),
+        keys.all_uavs(KeyKind.UAV_VISIT),
+        keys.all_uavs(KeyKind.UAV_OBSTACLE),
         keys.alive_all(),
     ]
 
@@ -54,9 +62,11 @@ def uav_writable_keys(keys: SwarmKeys, uav_id: str) -> list[str]:
 
 
 def swarm_access_control(
-    swarm: str, uav_ids: Iterable[str], *, leader_cn: str = "leader"
+    swarm: str, uav_ids: Iterable[str], *, leader_cn: str = "leader",
+    monitor_cn: str | None = None,
 ) -> dict[str, Any]:
-    """The router's `access_control` block for a leader and the given UAVs."""
+    """The router's `access_control` block for a leader, the given UAVs and optionally
+    a read-only monitor."""
     keys = SwarmKeys(swarm)
     leader_cn = validate_id(leader_cn, "leader certificate name")
     rules: list[dict[str, Any]] = [
@@ -80,9 +90,21 @@ def swarm_access_control(
     policies: list[dict[str, Any]] = [
         {"id": "leader", "rules": ["leader-all"], "subjects": ["leader"]}
     ]
+    if monitor_cn is not None:
+        monitor_cn = validate_id(monitor_cn, "monitor certificate name")
+        rules += [
+            {"id": "monitor-subscribe", "messages": _DECLARE, "flows": ["ingress"],
+             "permission": "allow", "key_exprs": [keys.everything()]},
+            {"id": "monitor-receive", "messages": _RECEIVE, "flows": ["egress"],
+             "permission": "allow", "key_exprs": [keys.everything()]},
+        ]
+        subjects.append({"id": "monitor", "cert_common_names": [monitor_cn]})
+        policies.append({"id": "monitor", "rules": ["monitor-subscribe", "monitor-receive",
+                                                    "uav-see-interest"],
+                         "subjects": ["monitor"]})
     for uav_id in uav_ids:
         uav_id = validate_id(uav_id, "uav id")
-        if uav_id == leader_cn:
+        if uav_id in (leader_cn, monitor_cn):
             raise KeyExprError(f"uav id {uav_id!r} is also the leader's certificate name")
         readable = uav_readable_keys(keys, uav_id)
         rules += [

@@ -95,6 +95,37 @@ def loopback_settings(
     }
 
 
+def mtls_settings(
+    ca: str | os.PathLike[str],
+    certificate: str | os.PathLike[str],
+    key: str | os.PathLike[str],
+    *,
+    mode: str = "client",
+    listen: list[str] | None = None,
+    connect: list[str] | None = None,
+    lease_ms: int = LOOPBACK_LEASE_MS,
+) -> dict[str, Any]:
+    """Settings of a session over mutual TLS: it presents `certificate` (its common name
+    is who it is to the router's access control, comms.acl) and trusts the CA `ca`.
+    A client connects to `connect`; a router (`mode` "router") listens on `listen`."""
+    if mode not in ("client", "peer", "router"):
+        raise CommsConfigError(f"mode must be client, peer or router, got {mode!r}")
+    if lease_ms < 100:
+        raise CommsConfigError(f"lease_ms must be >= 100, got {lease_ms}")
+    paths = {"root_ca_certificate": str(ca), "enable_mtls": True}
+    if mode == "router" or listen:
+        paths |= {"listen_certificate": str(certificate), "listen_private_key": str(key)}
+    if mode != "router":
+        paths |= {"connect_certificate": str(certificate), "connect_private_key": str(key)}
+    return {
+        "mode": mode,
+        "listen": {"endpoints": list(listen or [])},
+        "connect": {"endpoints": list(connect or []), "timeout_ms": -1},
+        "scouting": {"multicast": {"enabled": False}},
+        "transport": {"link": {"tx": {"lease": lease_ms}, "tls": paths}},
+    }
+
+
 def loopback_config(hub_port: int, *, hub: bool, lease_ms: int = LOOPBACK_LEASE_MS) -> zenoh.Config:
     """`loopback_settings` as a zenoh.Config."""
     return config_from_mapping(loopback_settings(hub_port, hub=hub, lease_ms=lease_ms))
@@ -151,5 +182,6 @@ __all__ = [
     "loopback_config",
     "loopback_settings",
     "merge_settings",
+    "mtls_settings",
     "zenoh_error_text",
 ]

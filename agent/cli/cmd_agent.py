@@ -21,6 +21,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="this UAV's id, overriding the file's uav_id (systemd: the instance)")
     p.add_argument("--mavlink-url", metavar="URL",
                    help="MAVSDK URL of the autopilot, overriding the file's mavlink_url")
+    p.add_argument("--insecure", action="store_true",
+                   help="run on a zenoh config that does not authenticate its peers "
+                        "(plain TCP, or TLS without mTLS): anyone on the network may "
+                        "publish as the leader")
     p.add_argument("--log-level", default="info",
                    choices=("debug", "info", "warning", "error"),
                    help="log level (default info); logs go to stderr")
@@ -39,8 +43,23 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from comms.config import as_config
+    from comms.security import authentication_problem, insecure_text
+    from planner.fields import ScenarioError
+
     config = load_agent_config(args.config, uav_id=args.uav_id, mavlink_url=args.mavlink_url)
     scenario = load_scenario(config.scenario)
+    try:
+        problem = authentication_problem(as_config(config.zenoh))
+    except CommsConfigError as exc:
+        raise ScenarioError("zenoh", str(exc)) from None
+    what = f"zenoh config {config.zenoh}" if not isinstance(config.zenoh, dict) else \
+        "the inline zenoh config"
+    if problem is not None and not args.insecure:
+        raise ScenarioError("zenoh", insecure_text(what, problem))
+    if problem is not None:
+        print(f"warning: {what} is not authenticated ({problem}): running insecure",
+              file=sys.stderr, flush=True)
     agent = UavAgent(config, scenario, notifier=SdNotifier.from_environ())
 
     async def main() -> None:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -21,8 +22,16 @@ EXIT_TERMINATED = 143
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("scenario", type=Path, help="scenario file (YAML or JSON)")
     p.add_argument("--zenoh", type=Path, metavar="FILE",
-                   help="zenoh config file (JSON5, JSON or YAML); default: zenoh's defaults "
-                        "(peer mode, multicast scouting)")
+                   help="zenoh config file (JSON5, JSON or YAML), authenticated (mTLS: see "
+                        "`skein certs`); default: zenoh's defaults (peer mode, multicast "
+                        "scouting, plain TCP), refused without --insecure")
+    p.add_argument("--insecure", action="store_true",
+                   help="run on a zenoh config that does not authenticate its peers "
+                        "(plain TCP, or TLS without mTLS): anyone on the network may "
+                        "publish as any UAV")
+    p.add_argument("--leader-id", default="leader", metavar="ID",
+                   help="id written in every assignment; agents follow only this id "
+                        "(default leader; with mTLS, the leader certificate's name)")
     p.add_argument("--swarm", default=DEFAULT_SWARM, metavar="NAME",
                    help=f"swarm name: keys live under skein/NAME/ (default {DEFAULT_SWARM})")
     p.add_argument("--land", action="store_true",
@@ -51,6 +60,7 @@ def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
 
     try:
         return LeaderSettings(
+            leader_id=args.leader_id,
             fleet_timeout_s=args.fleet_timeout,
             stale_after_s=args.stale_after,
             failsafe_grace_s=args.failsafe_grace,
@@ -67,8 +77,9 @@ def run(args: argparse.Namespace) -> int:
     import signal
 
     from agent.leader_runtime import LeaderResult, run_leader
-    from comms.config import CommsConfigError
+    from comms.config import CommsConfigError, as_config
     from comms.keys import KeyExprError, validate_id
+    from comms.security import authentication_problem, insecure_text
     from comms.session import SwarmSession
     from planner.fields import ScenarioError
     from planner.scenario import load_scenario
@@ -77,10 +88,19 @@ def run(args: argparse.Namespace) -> int:
     settings = settings_from_args(args)
     try:
         validate_id(args.swarm, "--swarm")
-        config: Any = args.zenoh if args.zenoh is not None else {}
+        validate_id(args.leader_id, "--leader-id")
+        config: Any = as_config(args.zenoh if args.zenoh is not None else {})
+        problem = authentication_problem(config)
+        what = f"zenoh config {args.zenoh}" if args.zenoh is not None else \
+            "zenoh's default config (no --zenoh)"
+        if problem is not None and not args.insecure:
+            raise ScenarioError("--zenoh", insecure_text(what, problem))
+        if problem is not None:
+            print(f"warning: {what} is not authenticated ({problem}): running insecure",
+                  file=sys.stderr, flush=True)
         session = SwarmSession.open(config, args.swarm)
     except (CommsConfigError, KeyExprError) as exc:
-        raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "--swarm",
+        raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "ids",
                             str(exc)) from None
 
     def log(line: str) -> None:

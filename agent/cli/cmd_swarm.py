@@ -37,6 +37,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="give up if the mission is not complete after S seconds (default 600)")
     p.add_argument("--fleet-timeout", type=float, default=60.0, metavar="S",
                    help="the leader waits at most S seconds for every agent (default 60)")
+    p.add_argument("--insecure", action="store_true",
+                   help="plain TCP without authentication or access control (default: mTLS "
+                        "and the swarm's access control, on certificates made for the run)")
     p.add_argument("--no-record", action="store_true", help="agents do not record MCAP files")
     p.add_argument("--no-offline", action="store_true",
                    help="skip the offline plan of the same assignment in the summary")
@@ -114,7 +117,7 @@ def run(args: argparse.Namespace) -> int:
         options = SwarmOptions(
             scenario=args.scenario, out_dir=out_dir, time_scale=args.time_scale,
             swarm=args.swarm, land=args.land, fleet_timeout_s=args.fleet_timeout,
-            record=not args.no_record)
+            record=not args.no_record, secure=not args.insecure)
     except SwarmError as exc:
         raise ScenarioError("options", str(exc)) from None
 
@@ -138,8 +141,10 @@ def run(args: argparse.Namespace) -> int:
         swarm = LocalSwarm(options, log=say)
         display = Display(sys.stdout, options.time_scale)
         say(f"swarm {options.swarm}: {len(swarm.uav_ids)} UAVs, "
-            f"{len(swarm.scenario.waypoints)} waypoints, time scale {options.time_scale:g}; "
-            f"logs in {out_dir / 'logs'}")
+            f"{len(swarm.scenario.waypoints)} waypoints, time scale {options.time_scale:g}, "
+            + ("mTLS and access control (certificates for this run)" if options.secure
+               else "INSECURE: plain TCP, no access control")
+            + f"; logs in {out_dir / 'logs'}")
         async with swarm:
             t0 = time.monotonic()
             tails: dict[str, LogTail] = {}

@@ -19,6 +19,7 @@ from planner.fields import ScenarioError
 COMMANDS: dict[str, str] = {
     "agent": "agent.cli.cmd_agent",
     "assign": "agent.cli.cmd_assign",
+    "certs": "agent.cli.cmd_certs",
     "leader": "agent.cli.cmd_leader",
     "plan": "agent.cli.cmd_plan",
     "sim": "agent.cli.cmd_sim",

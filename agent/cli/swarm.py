@@ -14,8 +14,14 @@ that a Ctrl-C reaches this process only, and it stops them in order):
 - `skein leader SCENARIO` (its summary written to OUT/leader.json).
 
 Zenoh on loopback: this process is the hub (it outlives every child, so a leader can be
-killed and restarted, and it watches the mission for the display and the summary); the
-leader and the agents are peers that connect to it and then to each other.
+killed and restarted, and it watches the mission for the display and the summary).
+Secure by default: the hub is a zenoh router with mutual TLS and the swarm's access
+control (comms.acl), on certificates made for this run only (OUT/config/tls, by
+comms.certs); the leader and every agent connect to it as clients with their own
+certificate, so each UAV may write only its own keys and only the leader assignments.
+With `secure=False` (`skein swarm --insecure`) the hub is a plain TCP peer and the
+others peers connecting to it and then to each other, and anyone on loopback may
+publish anything.
 
 Children never outlive this process: they are stopped on exit, on error, on Ctrl-C or
 SIGTERM (SIGINT, then SIGTERM, then SIGKILL to each process group, with timeouts), and a
@@ -52,7 +58,9 @@ from agent.cli.swarm_report import (
     parse_vehicle_stats,
     plot_tracks,
 )
-from comms.config import free_local_port, loopback_settings
+from comms.acl import swarm_access_control
+from comms.certs import write_swarm_certs
+from comms.config import free_local_port, loopback_settings, merge_settings, mtls_settings
 from comms.keys import KeyKind
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
@@ -106,6 +114,8 @@ class SwarmOptions:
     agent_settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     """Extra keys for every agent's config file (agent.agent_config)."""
     python: str = sys.executable
+    secure: bool = True
+    """mTLS and access control with certificates made for the run (else plain TCP)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_scale) and 0 < self.time_scale <= MAX_TIME_SCALE):
@@ -246,6 +256,7 @@ class LocalSwarm:
         self.started_at: float | None = None
         self._reaper: asyncio.subprocess.Process | None = None
         self._zenoh_file = self.out / "config" / "zenoh-peer.json5"
+        self._tls_dir = self.out / "config" / "tls"
         self._handles: list[Any] = []
         self._registered: set[int] = set()
         self.base_port = 0
@@ -271,10 +282,7 @@ class LocalSwarm:
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         self.hub_port = free_local_port()
         self.base_port = free_udp_ports(len(self.uav_ids))
-        self._zenoh_file.write_text(
-            json.dumps(loopback_settings(self.hub_port, hub=False), indent=1) + "\n")
-        self.hub = SwarmSession.open(loopback_settings(self.hub_port, hub=True),
-                                     self.options.swarm)
+        self.hub = SwarmSession.open(self._hub_settings(), self.options.swarm)
         self._watch(self.hub, loop)
         self._reaper = await asyncio.create_subprocess_exec(
             self.options.python, "-c", _REAPER, stdin=asyncio.subprocess.PIPE,
@@ -286,8 +294,36 @@ class LocalSwarm:
             "--time-scale", f"{self.options.time_scale:g}"])
         for i, uav_id in enumerate(self.uav_ids):
             config = self._write_agent_config(uav_id, self.base_port + i)
-            self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
+            self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config),
+                                                             *self._insecure()])
         await self.start_leader()
+
+    def _hub_settings(self) -> dict[str, Any]:
+        """The hub's zenoh settings; writes every child's zenoh file (and, secure, the
+        run's certificates)."""
+        if not self.options.secure:
+            self._zenoh_file.write_text(
+                json.dumps(loopback_settings(self.hub_port, hub=False), indent=1) + "\n")
+            return loopback_settings(self.hub_port, hub=True)
+        certs = write_swarm_certs(self._tls_dir, self.options.swarm, self.uav_ids,
+                                  days=2, overwrite=True)
+        endpoint = f"tls/127.0.0.1:{self.hub_port}"
+        for name in (*self.uav_ids, "leader"):
+            settings = mtls_settings(certs.ca, certs.certificate(name).resolve(),
+                                     certs.key(name).resolve(), connect=[endpoint])
+            settings["transport"]["link"]["tls"]["root_ca_certificate"] = \
+                str(certs.ca.resolve())
+            self._zenoh_path(name).write_text(json.dumps(settings, indent=1) + "\n")
+        router = mtls_settings(certs.ca, certs.certificate("router"), certs.key("router"),
+                               mode="router", listen=[endpoint])
+        return merge_settings(router, {"access_control": swarm_access_control(
+            self.options.swarm, self.uav_ids)})
+
+    def _zenoh_path(self, name: str) -> Path:
+        """The zenoh config file of child `name` (a UAV id or "leader")."""
+        if not self.options.secure:
+            return self._zenoh_file
+        return self.out / "config" / f"zenoh-{name}.json5"
 
     def _watch(self, hub: SwarmSession, loop: asyncio.AbstractEventLoop) -> None:
         keys = hub.keys
@@ -311,7 +347,7 @@ class LocalSwarm:
             "uav_id": uav_id,
             "scenario": str(self.scenario_path),
             "mavlink_url": f"udpin://127.0.0.1:{port}",
-            "zenoh": str(self._zenoh_file.resolve()),
+            "zenoh": str(self._zenoh_path(uav_id).resolve()),
             "swarm": self.options.swarm,
             "time_scale": self.options.time_scale,
             "takeoff": True,
@@ -349,7 +385,8 @@ class LocalSwarm:
             raise SwarmError("a leader is already running")
         n = len(self.leaders) + 1
         name = "leader" if n == 1 else f"leader-{n}"
-        args = ["leader", str(self.scenario_path), "--zenoh", str(self._zenoh_file.resolve()),
+        args = ["leader", str(self.scenario_path), "--zenoh",
+                str(self._zenoh_path("leader").resolve()), *self._insecure(),
                 "--swarm", self.options.swarm, "--fleet-timeout",
                 f"{self.options.fleet_timeout_s:g}",
                 "--summary", str((self.out / "leader.json").resolve()),
@@ -359,6 +396,9 @@ class LocalSwarm:
         self.leader = await self._spawn(name, args)
         self.leaders.append(self.leader)
         return self.leader
+
+    def _insecure(self) -> list[str]:
+        return [] if self.options.secure else ["--insecure"]
 
     def kill_leader(self, sig: int = signal.SIGKILL) -> None:
         if self.leader is not None:
