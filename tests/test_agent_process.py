@@ -117,7 +117,7 @@ def test_agent_process_notifies_systemd_flies_and_stops_on_sigterm(tmp_path) -> 
 
     with start_vehicles([spec], time_scale=TIME_SCALE) as running:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "agent.cli", "agent", "--config", str(config)],
+            [sys.executable, "-m", "agent.cli", "agent", "--config", str(config), "--insecure"],
             cwd=REPO, env=env, stdout=log, stderr=subprocess.STDOUT)
         try:
             figures = run(lambda: body(proc), timeout_s=60.0)

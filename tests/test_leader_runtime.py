@@ -298,7 +298,7 @@ def test_leader_command_exits_0_and_writes_its_summary(tmp_path: Path) -> None:
             swarm.start()
             proc = await asyncio.create_subprocess_exec(
                 sys.executable, "-m", "agent.cli", "leader", str(scenario_file),
-                "--zenoh", str(zenoh_file), "--swarm", SWARM, "--land",
+                "--zenoh", str(zenoh_file), "--insecure", "--swarm", SWARM, "--land",
                 "--fleet-timeout", "20", "--summary", str(summary_file),
                 cwd=REPO, stdout=subprocess.PIPE, stderr=subprocess.STDOUT)
             out, _ = await asyncio.wait_for(proc.communicate(), 40.0)
@@ -324,10 +324,12 @@ def test_leader_command_stops_on_sigterm_while_waiting(tmp_path: Path) -> None:
     zenoh_file.write_text(json.dumps(loopback_settings(free_local_port(), hub=True)))
     proc = subprocess.Popen(
         [sys.executable, "-m", "agent.cli", "leader", str(scenario_file), "--zenoh",
-         str(zenoh_file), "--swarm", SWARM], cwd=REPO, stdout=subprocess.PIPE,
+         str(zenoh_file), "--insecure", "--swarm", SWARM], cwd=REPO, stdout=subprocess.PIPE,
         stderr=subprocess.STDOUT, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     try:
         assert proc.stdout is not None
+        warning = proc.stdout.readline().decode()
+        assert "not authenticated" in warning and "running insecure" in warning
         first = proc.stdout.readline().decode()
         assert "waiting for the fleet" in first
         proc.send_signal(signal.SIGTERM)

@@ -126,7 +126,7 @@ def _fly_and_kill(directory: Path) -> KilledFlight:
 
     with start_vehicles([spec], time_scale=TIME_SCALE), log_path.open("w") as log:
         proc = subprocess.Popen(
-            [sys.executable, "-m", "agent.cli", "agent", "--config", str(config)],
+            [sys.executable, "-m", "agent.cli", "agent", "--config", str(config), "--insecure"],
             cwd=REPO, env=os.environ.copy(), stdout=log, stderr=subprocess.STDOUT)
         try:
             kill_ns = run(lambda: body(proc), timeout_s=60.0)
