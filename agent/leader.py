@@ -62,7 +62,7 @@ from agent.trust import (
     gossip_corroborated,
     next_epoch,
     rebuild_epoch,
-    trail_passes_near,
+    trail_comes_near,
     visit_radius_m,
 )
 from comms.messages import (
@@ -447,7 +447,7 @@ class LeaderCore:
     def _near(self, view: UavView, waypoint_id: str) -> bool:
         radius = visit_radius_m(self.scenario.planning.waypoint_tolerance, self.scenario.dim,
                                 self.settings.trust)
-        return trail_passes_near(tuple(view.trail), self._positions[waypoint_id], radius)
+        return trail_comes_near(tuple(view.trail), self._positions[waypoint_id], radius)
 
     def _refuse_visit(self, reason: Rejection, waypoint_id: str, uav_id: str,
                       detail: str) -> None:

@@ -26,7 +26,6 @@ No clocks here: every `now` is an argument.
 
 from __future__ import annotations
 
-import itertools
 import logging
 import math
 import threading
@@ -77,9 +76,10 @@ class TrustLimits:
     clock_skew_s: float = 2.0
     """Largest difference between two processes' clocks: a stamp later than the
     receiver's clock by more is refused (> 0)."""
-    visit_slack_m: float = 1.0
+    visit_slack_m: float = 3.0
     """Added to the waypoint tolerance when a visit is checked against the visitor's
-    states (they sample its path at the state rate) (>= 0)."""
+    states: they sample its path at the state rate (10 Hz: 2 m apart at 20 m/s, e.g. a
+    5 m/s vehicle simulated 4 times faster) (>= 0)."""
     obstacle_rate_per_s: float = 1.0
     """Obstacle reports a UAV may send a second, on average (> 0)."""
     obstacle_burst: int = 5
@@ -164,27 +164,17 @@ def check_assignment(assignment: Assignment, *, leader_id: str, current_epoch: i
 # --- visits --------------------------------------------------------------------------
 
 
-def segment_distance(a: np.ndarray, b: np.ndarray, p: np.ndarray) -> float:
-    """Euclidean distance from point `p` to the segment [a, b]."""
-    ab = b - a
-    denom = float(ab @ ab)
-    t = 0.0 if denom <= 0.0 else min(1.0, max(0.0, float((p - a) @ ab) / denom))
-    return float(np.linalg.norm(a + t * ab - p))
-
-
-def trail_passes_near(trail: Sequence[Sequence[float]], point: Sequence[float],
-                      radius_m: float) -> bool:
-    """Whether the polyline through a UAV's recent state positions passes within
-    `radius_m` of `point` (a single position: its distance)."""
-    if not trail:
-        return False
+def trail_comes_near(trail: Sequence[Sequence[float]], point: Sequence[float],
+                     radius_m: float) -> bool:
+    """Whether one of a UAV's recent state positions is within `radius_m` of `point`
+    (Euclidean). Samples, not the polyline through them: a forged far-away position
+    between two real ones cannot draw a line across the map."""
     p = np.asarray(point, dtype=np.float64)
-    rows = [np.asarray(q, dtype=np.float64) for q in trail]
-    if any(r.shape != p.shape for r in rows):
-        return False
-    if len(rows) == 1:
-        return float(np.linalg.norm(rows[0] - p)) <= radius_m
-    return any(segment_distance(a, b, p) <= radius_m for a, b in itertools.pairwise(rows))
+    for q in trail:
+        r = np.asarray(q, dtype=np.float64)
+        if r.shape == p.shape and float(np.linalg.norm(r - p)) <= radius_m:
+            return True
+    return False
 
 
 def visit_radius_m(tolerance_m: float, dim: int, limits: TrustLimits = DEFAULT_LIMITS) -> float:
@@ -340,7 +330,6 @@ __all__ = [
     "guarded",
     "next_epoch",
     "rebuild_epoch",
-    "segment_distance",
-    "trail_passes_near",
+    "trail_comes_near",
     "visit_radius_m",
 ]
