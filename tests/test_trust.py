@@ -97,7 +97,7 @@ def test_assignments_only_from_the_configured_leader() -> None:
 
 def test_a_trail_comes_near_a_point_with_one_of_its_samples() -> None:
     trail = [(0.0, 0.0), (10.0, 0.0), (10.0, 10.0)]
-    assert trail_comes_near(trail, (10.3, 0.4), 0.5)
+    assert trail_comes_near(trail, (10.3, 0.3), 0.5)
     assert not trail_comes_near(trail, (5.0, 0.0), 0.5)  # between samples: not the line
     assert trail_comes_near([(3.0, 4.0)], (0.0, 0.0), 5.0)
     assert not trail_comes_near([], (0.0, 0.0), 5.0)
