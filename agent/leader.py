@@ -388,6 +388,7 @@ class LeaderCore:
             self.rejections.count(reason, f"obstacle {report.obstacle_id} from "
                                           f"{report.reporter_id}")
             return
+        self._obstacle_gate.accept(report.reporter_id, report.obstacle_id)
         self.obstacle_map_version += 1
         entry = ObstacleDiscovered(
             reporter_id=self.settings.leader_id,

@@ -201,16 +201,17 @@ class _Bucket:
 
 
 class ObstacleGate:
-    """Per-UAV caps on obstacle reports: a token bucket (rate and burst) and a count of
-    distinct obstacles. State, but no clock: `now` is passed in (seconds)."""
+    """Per-UAV caps on obstacle reports: a token bucket (rate and burst) that every new
+    report draws on, and a count of the distinct obstacles accepted from it. State, but
+    no clock: `now` is passed in (seconds)."""
 
     def __init__(self, limits: TrustLimits = DEFAULT_LIMITS) -> None:
         self.limits = limits
         self._buckets: dict[str, _Bucket] = {}
 
     def admit(self, reporter_id: str, obstacle_id: str, now: float) -> Rejection | None:
-        """Take one report (None) or say why not. A repeat of an obstacle already
-        admitted from this reporter costs nothing."""
+        """May this report be looked at (None) or not? A repeat of an obstacle accepted
+        from this reporter costs nothing; `accept` it once it passed the other checks."""
         limits = self.limits
         bucket = self._buckets.get(reporter_id)
         if bucket is None:
@@ -228,8 +229,13 @@ class ObstacleGate:
         if bucket.tokens < 1.0:
             return Rejection.OBSTACLE_RATE
         bucket.tokens -= 1.0
-        bucket.ids.add(obstacle_id)
         return None
+
+    def accept(self, reporter_id: str, obstacle_id: str) -> None:
+        """Count an admitted report that passed the other checks."""
+        bucket = self._buckets.get(reporter_id)
+        if bucket is not None:
+            bucket.ids.add(obstacle_id)
 
 
 def check_obstacle_bounds(lo: ArrayLike, hi: ArrayLike,

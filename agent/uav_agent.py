@@ -432,6 +432,7 @@ class UavAgent:
                                   self.scenario.sensor_range))) is not None:
             self.rejections.count(refused, f"obstacle {msg.obstacle_id} from {msg.reporter_id}")
             return
+        self._obstacle_gate.accept(msg.reporter_id, msg.obstacle_id)
         try:
             obstacle = polytope_of(msg, self.dim, self.scenario.safety_margin,
                                    self._scenario_obstacles)

@@ -118,12 +118,15 @@ def test_gossip_needs_every_other_reporter_up_to_two() -> None:
 def test_obstacle_reports_are_capped_in_rate_and_count_per_uav() -> None:
     gate = ObstacleGate(TrustLimits(obstacle_rate_per_s=1.0, obstacle_burst=2,
                                     obstacles_per_uav=3))
-    assert gate.admit("u1", "a", 0.0) is None
-    assert gate.admit("u1", "b", 0.0) is None
+    for oid in ("a", "b"):
+        assert gate.admit("u1", oid, 0.0) is None
+        gate.accept("u1", oid)
     assert gate.admit("u1", "c", 0.0) is Rejection.OBSTACLE_RATE
     assert gate.admit("u1", "a", 0.0) is None  # a repeat costs nothing
     assert gate.admit("u2", "c", 0.0) is None  # another UAV has its own bucket
     assert gate.admit("u1", "c", 1.0) is None
+    assert gate.admit("u1", "x", 2.0) is None  # admitted, refused later: not counted
+    gate.accept("u1", "c")
     assert gate.admit("u1", "d", 10.0) is Rejection.OBSTACLE_COUNT
 
 
