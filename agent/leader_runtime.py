@@ -20,7 +20,7 @@ from typing import TYPE_CHECKING
 
 from agent.leader import AssignRequest, LeaderCore, LeaderSettings, LeaderSummary, Outbox
 from agent.leader_routes import solve_request
-from agent.trust import Rejection, guarded
+from agent.trust import Rejection, guarded, make_prescreen
 from comms.keys import KeyKind
 from comms.messages import Message, ObstacleDiscovered, UavState, WaypointVisited
 from comms.session import CommsError
@@ -60,6 +60,9 @@ async def run_leader(
     last_dropped = 0
 
     rejections = core.rejections
+    session.decoder.prescreen = make_prescreen(  # the cheap rules before full decoding
+        rejections, time.time_ns, current_epoch=lambda: core.epoch if core.epoch > 0 else None,
+        limits=settings.trust)
 
     def on_state(received: Received) -> None:
         if isinstance(received.message, UavState):

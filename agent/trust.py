@@ -30,10 +30,10 @@ import logging
 import math
 import threading
 from collections import Counter
-from collections.abc import Callable, Iterable, Sequence
+from collections.abc import Callable, Iterable, Mapping, Sequence
 from dataclasses import dataclass, field
 from enum import StrEnum
-from typing import TypeVar
+from typing import Any, TypeVar
 
 import numpy as np
 from numpy.typing import ArrayLike
@@ -147,6 +147,25 @@ def check_stamp(stamp_ns: int, now_ns: int, limits: TrustLimits = DEFAULT_LIMITS
     """A stamp no later than the receiver's clock plus the clock skew."""
     if stamp_ns > now_ns + round(limits.clock_skew_s * 1e9):
         return Rejection.FUTURE_STAMP
+    return None
+
+
+def prescreen(document: Mapping[str, Any], now_ns: int, *, leader_id: str | None = None,
+              current_epoch: int | None = None, limits: TrustLimits = DEFAULT_LIMITS
+              ) -> Rejection | None:
+    """The stamp, epoch and leader rules on a parsed wire document, before the codec
+    builds the message (a hostile plan costs ~10 µs to parse, ~70 µs to validate):
+    refuse cheaply what the full rules would refuse anyway. Fields of the wrong type
+    are left to the codec. `leader_id`: refuse assignments of another leader."""
+    stamp = document.get("stamp_ns")
+    if type(stamp) is int and check_stamp(stamp, now_ns, limits) is not None:
+        return Rejection.FUTURE_STAMP
+    epoch = document.get("mission_epoch")
+    if type(epoch) is int and check_epoch(epoch, current_epoch, limits) is not None:
+        return Rejection.EPOCH_OUT_OF_WINDOW
+    if leader_id is not None and document.get("schema") == Assignment.SCHEMA_NAME and \
+            document.get("leader_id") != leader_id:
+        return Rejection.NOT_LEADER
     return None
 
 
@@ -320,6 +339,23 @@ def guarded(handler: Callable[[T], object], counter: RejectionCounter
     return safe
 
 
+def make_prescreen(counter: RejectionCounter, clock_ns: Callable[[], int], *,
+                   current_epoch: Callable[[], int | None], leader_id: str | None = None,
+                   limits: TrustLimits = DEFAULT_LIMITS
+                   ) -> Callable[[str, Mapping[str, Any]], bool]:
+    """A `comms.codec.Decoder` prescreen applying `prescreen`, counting its refusals."""
+
+    def screen(key: str, document: Mapping[str, Any]) -> bool:
+        reason = prescreen(document, clock_ns(), leader_id=leader_id,
+                           current_epoch=current_epoch(), limits=limits)
+        if reason is None:
+            return True
+        counter.count(reason, f"on {key}")
+        return False
+
+    return screen
+
+
 __all__ = [
     "DEFAULT_LIMITS",
     "EPOCH_LIMIT",
@@ -334,7 +370,9 @@ __all__ = [
     "check_stamp",
     "gossip_corroborated",
     "guarded",
+    "make_prescreen",
     "next_epoch",
+    "prescreen",
     "rebuild_epoch",
     "trail_comes_near",
     "visit_radius_m",

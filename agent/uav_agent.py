@@ -61,7 +61,14 @@ from agent.planning_worker import PlanJob, PlanningWorker, PlanOutcome
 from agent.route import AssignmentOutcome, RouteState
 from agent.sdnotify import SdNotifier
 from agent.setpoint_stream import GapMeter, PlanTrack, compose_setpoint, sanitise_velocity
-from agent.trust import ObstacleGate, RejectionCounter, check_assignment, check_obstacle, guarded
+from agent.trust import (
+    ObstacleGate,
+    RejectionCounter,
+    check_assignment,
+    check_obstacle,
+    guarded,
+    make_prescreen,
+)
 from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError, VehicleTelemetry
 from agent.visit_book import VisitBook
 from comms.codec import DropReason
@@ -289,6 +296,9 @@ class UavAgent:
             _log.info("%s: cost maps ready in %.1f s", self.uav_id, time.perf_counter() - t_maps)
             with SwarmSession.open(self.config.zenoh, self.config.swarm) as session:
                 self.session = session
+                session.decoder.prescreen = make_prescreen(  # cheap trust rules first
+                    self.rejections, time.time_ns, leader_id=self.config.leader_id,
+                    current_epoch=lambda: self.route.epoch if self.route.has_assignment else None)
                 session.announce_uav(self.uav_id)
                 self._subscribe(session)
                 vehicle = MavsdkVehicle(self.config.mavlink_url, self.limits,

@@ -20,7 +20,7 @@ import json
 import math
 import threading
 from collections import Counter
-from collections.abc import Mapping
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from enum import StrEnum
 from typing import Any, TypeVar
@@ -195,11 +195,18 @@ class Decoder:
 
     A refused payload returns None and is counted (per key, per expected type, per
     reason). Thread-safe: zenoh calls subscribers from its own threads.
+
+    `prescreen(key, document)`, if given, sees each parsed JSON object before it is
+    validated and built: False drops it (cheaply; the prescreen counts it itself, e.g.
+    by the trust rules of agent.trust).
     """
 
-    def __init__(self, *, swarm: str | None = None, max_payload_bytes: int = MAX_PAYLOAD_BYTES):
+    def __init__(self, *, swarm: str | None = None, max_payload_bytes: int = MAX_PAYLOAD_BYTES,
+                 prescreen: Callable[[str, Mapping[str, Any]], bool] | None = None):
         self.swarm = swarm
         self.max_payload_bytes = max_payload_bytes
+        self.prescreen = prescreen
+        self.prescreened = 0
         self._lock = threading.Lock()
         self._decoded = 0
         self._by_key: Counter[str] = Counter()
@@ -224,7 +231,13 @@ class Decoder:
             self.count_drop(key, "unknown", DropReason.UNKNOWN_KEY, f"not a data key: {key}")
             return None
         try:
-            message = self._parse(expected, payload)
+            document = parse_json(payload, self.max_payload_bytes)
+            if self.prescreen is not None and isinstance(document, Mapping) and \
+                    not self.prescreen(key, document):
+                with self._lock:
+                    self.prescreened += 1
+                return None
+            message = from_json_obj(document, expected)
             if info.uav_id is not None and sender_id(message) != info.uav_id:
                 raise SchemaError(
                     DropReason.KEY_MISMATCH,
