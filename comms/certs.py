@@ -191,6 +191,38 @@ def write_swarm_certs(directory: Path, swarm: str, uav_ids: Iterable[str], *,
     return SwarmCerts(directory, names)
 
 
+def write_swarm_configs(certs: SwarmCerts, swarm: str, uav_ids: Sequence[str], *,
+                        leader_id: str = "leader", connect: Sequence[str],
+                        listen: Sequence[str], install_dir: Path | None = None,
+                        lease_ms: int = 3000) -> list[Path]:
+    """zenoh configs next to the certificates: `zenoh-router.json5` (mTLS and the
+    swarm's access control, comms.acl) and `zenoh-<name>.json5` for every UAV and the
+    leader (clients of the routers at `connect`). Paths in them point at
+    `install_dir` (default: where the certificates are)."""
+    import json
+
+    from comms.acl import swarm_access_control
+    from comms.config import merge_settings, mtls_settings
+
+    where = install_dir if install_dir is not None else certs.directory.resolve()
+    ca = where / "ca.pem"
+    written: list[Path] = []
+    for name in (*uav_ids, leader_id):
+        settings = mtls_settings(ca, where / f"{name}.pem", where / f"{name}.key",
+                                 connect=list(connect), lease_ms=lease_ms)
+        path = certs.directory / f"zenoh-{name}.json5"
+        path.write_text(json.dumps(settings, indent=1) + "\n")
+        written.append(path)
+    router = merge_settings(
+        mtls_settings(ca, where / f"{ROUTER_CN}.pem", where / f"{ROUTER_CN}.key",
+                      mode="router", listen=list(listen), lease_ms=lease_ms),
+        {"access_control": swarm_access_control(swarm, uav_ids, leader_cn=leader_id)})
+    path = certs.directory / "zenoh-router.json5"
+    path.write_text(json.dumps(router, indent=1) + "\n")
+    written.append(path)
+    return written
+
+
 __all__ = [
     "DEFAULT_HOSTS",
     "ROUTER_CN",
@@ -201,4 +233,5 @@ __all__ = [
     "make_ca",
     "make_leaf",
     "write_swarm_certs",
+    "write_swarm_configs",
 ]

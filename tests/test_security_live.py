@@ -206,3 +206,35 @@ def test_skein_certs_writes_a_ca_and_one_certificate_per_name(tmp_path: Path) ->
     again = subprocess.run([sys.executable, "-m", "agent.cli", "certs", str(out), "--uav", "x"],
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and again.stderr.count("\n") == 1 and "exists" in again.stderr
+
+
+def test_the_zenoh_configs_of_skein_certs_fly_over_mtls_and_the_acl(tmp_path: Path) -> None:
+    """`skein certs --connect/--listen` writes the router's config (mTLS + ACL) and each
+    client's: loaded from those files, uav1 reaches the leader and may not pose as uav2."""
+    port = free_local_port()
+    endpoint = f"tls/127.0.0.1:{port}"
+    out = tmp_path / "tls"
+    assert main(["certs", str(out), "--uav", "uav1", "--uav", "uav2", "--swarm", "demo",
+                 "--connect", endpoint, "--listen", endpoint]) == 0
+
+    async def body() -> None:
+        with SwarmSession.open(out / "zenoh-router.json5", "demo"):
+            leader = SwarmSession.open(out / "zenoh-leader.json5", "demo")
+            uav1 = SwarmSession.open(out / "zenoh-uav1.json5", "demo")
+            try:
+                got: list[Received] = []
+                leader.subscribe(leader.keys.all_uavs(KeyKind.UAV_STATE), got.append)
+                assert await uav1.wait_for_subscribers(uav1.keys.uav_state("uav1"))
+                for _ in range(3):
+                    uav1.publish(holding("uav1", time.time_ns()))
+                    uav1.put_raw(uav1.keys.uav_state("uav2"),
+                                 encode(holding("uav2", time.time_ns())))
+                    await asyncio.sleep(0.1)
+                await eventually(lambda: len(got) >= 3)
+                await asyncio.sleep(0.3)
+                assert {r.key for r in got} == {leader.keys.uav_state("uav1")}
+            finally:
+                uav1.close()
+                leader.close()
+
+    run(body, timeout_s=30.0)

@@ -23,14 +23,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--router-host", action="append", default=[], metavar="HOST",
                    help="a host name or address the router is reached at (repeat; default "
                         "localhost and 127.0.0.1): clients check it against the endpoint")
+    p.add_argument("--connect", action="append", default=[], metavar="ENDPOINT",
+                   help="router endpoint the clients connect to (repeat; default "
+                        "tls/localhost:7447)")
+    p.add_argument("--listen", action="append", default=[], metavar="ENDPOINT",
+                   help="endpoint the router listens on (repeat; default tls/0.0.0.0:7447)")
+    p.add_argument("--install-dir", type=Path, metavar="DIR",
+                   help="where the files will live on the machines (written in the zenoh "
+                        "configs; default DIR itself), e.g. /etc/skein/tls")
     p.add_argument("--days", type=int, default=365, metavar="N",
                    help="validity in days (default 365)")
     p.add_argument("--force", action="store_true", help="overwrite existing files")
 
 
 def run(args: argparse.Namespace) -> int:
-    from comms.certs import DEFAULT_HOSTS, CertError, write_swarm_certs
+    from comms.certs import DEFAULT_HOSTS, CertError, write_swarm_certs, write_swarm_configs
+    from comms.config import CommsConfigError, config_from_file
     from comms.keys import KeyExprError
+    from comms.security import SECURE_PROTOCOLS, authentication_problem
     from planner.fields import ScenarioError
     from planner.scenario import load_scenario
 
@@ -39,14 +49,26 @@ def run(args: argparse.Namespace) -> int:
         + args.uav))
     if not uavs:
         raise ScenarioError("--uav", "no UAV ids: give --scenario or --uav")
+    for option, endpoints in (("--connect", args.connect), ("--listen", args.listen)):
+        plain = [e for e in endpoints if not e.startswith(SECURE_PROTOCOLS)]
+        if plain:
+            raise ScenarioError(option, f"{plain[0]}: must be a tls/ or quic/ endpoint")
     try:
         certs = write_swarm_certs(args.out, args.swarm, uavs, leader_id=args.leader_id,
                                   router_hosts=tuple(args.router_host) or DEFAULT_HOSTS,
                                   days=args.days, overwrite=args.force)
-    except (CertError, KeyExprError) as exc:
+        configs = write_swarm_configs(
+            certs, args.swarm, uavs, leader_id=args.leader_id,
+            connect=args.connect or ["tls/localhost:7447"],
+            listen=args.listen or ["tls/0.0.0.0:7447"], install_dir=args.install_dir)
+    except (CertError, KeyExprError, CommsConfigError) as exc:
         raise ScenarioError("certs", str(exc)) from None
     except OSError as exc:
         raise ScenarioError(str(args.out), f"cannot write: {exc.strerror}") from None
+    bad = [c for c in configs if authentication_problem(config_from_file(c)) is not None]
+    if bad:  # cannot happen with the endpoints checked above: a last guard
+        raise ScenarioError("certs", f"{bad[0]}: not authenticated")
     print(f"CA {certs.ca}; certificates for {', '.join(certs.names)} in {certs.directory} "
-          "(keys mode 0600; keep ca.key offline)")
+          "(keys mode 0600; keep ca.key offline); zenoh configs: zenoh-router.json5 (mTLS "
+          "and access control), zenoh-<name>.json5 (clients)")
     return 0
