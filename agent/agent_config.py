@@ -7,7 +7,7 @@ code 2 on the command line). Relative paths are relative to the config file.
     uav_id: uav1                          # this UAV (a scenario vehicle id)
     scenario: paper-2d.yaml               # map, vehicle limits, dt / horizon / budget
     mavlink_url: udpin://127.0.0.1:14540  # MAVSDK connection URL of the autopilot
-    zenoh: zenoh-peer.json5               # zenoh config file, or an inline mapping
+    zenoh: zenoh-{uav_id}.json5           # zenoh config file ({uav_id} filled in), or a mapping
     swarm: demo                           # swarm name: keys live under skein/<swarm>/
     leader_id: leader                     # optional: assignments only from this leader id
     recording: out/uav1.mcap              # optional: record every solve (MCAP)
@@ -157,6 +157,8 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     elif url is _MISSING:
         raise AgentConfigError("mavlink_url", "missing required field (or give --mavlink-url)")
     zenoh = _zenoh(top, base_dir)
+    if isinstance(zenoh, Path) and "{uav_id}" in str(zenoh):  # one file for a fleet
+        zenoh = Path(str(zenoh).replace("{uav_id}", str(file_uav)))
     swarm = top.get("swarm", _identifier)
     leader_id = top.get("leader_id", _identifier, "leader")
     recording = top.get("recording", _optional(_path(base_dir)), None)

@@ -106,3 +106,23 @@ def test_leader_unit_runs_the_leader_command() -> None:
 
     args = build_parser().parse_args(["leader", "s.yaml", "--zenoh", "z.json5", "--swarm", "s"])
     assert args.swarm == "s"
+
+
+def test_units_and_examples_use_the_mtls_configs_of_skein_certs() -> None:
+    """The deployment is secure by default: the leader's, each agent's and the router's
+    zenoh configs are the mTLS (+ access control) files that `skein certs` writes."""
+    leader = (UNITS / "skein-leader.service").read_text()  # several Environment= lines
+    assert "Environment=SKEIN_ZENOH_CONFIG=/etc/skein/tls/zenoh-leader.json5\n" in leader
+    assert "/etc/skein/tls/zenoh-leader.json5" in (UNITS / "leader.env.example").read_text()
+    zenohd = (UNITS / "zenohd.service").read_text()
+    assert "Environment=ZENOHD_CONFIG=/etc/skein/tls/zenoh-router.json5\n" in zenohd
+    assert _unit("zenohd.service")["Service"]["SupplementaryGroups"] == "skein"
+    import yaml
+
+    from agent.agent_config import config_from_dict
+
+    example = yaml.safe_load((UNITS / "agent.yaml.example").read_text())
+    config = config_from_dict(example, base_dir=Path("/etc/skein"), uav_id="uav3")
+    assert config.zenoh == Path("/etc/skein/tls/zenoh-uav3.json5")
+    assert config.leader_id == "leader"
+    assert "skein certs" in (UNITS / "README.md").read_text()
