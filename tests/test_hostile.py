@@ -222,8 +222,10 @@ def test_hostile_campaign_during_the_paper_mission(tmp_path: Path) -> None:
             finally:
                 attacker.close()
             leader_log = swarm.leader.log_text() if swarm.leader else ""
-            await swarm.finish(offline=False, plot=False, leader_exit=code)
+            report = await swarm.finish(offline=False, plot=False, leader_exit=code)
             assert code == 0, leader_log[-3000:]
+            assert set(report.rejected_messages) == {*UAVS, "leader"}  # in summary.json
+            assert any("refused by the trust rules" in line for line in report.lines())
             assert running == dict.fromkeys(UAVS, True)
             summary = swarm.leader_summary()
             assert summary is not None and summary["complete"] is True

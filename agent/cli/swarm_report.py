@@ -98,6 +98,9 @@ class SwarmReport:
     """Malformed messages dropped, per agent and by the leader ("leader")."""
     vehicles: Mapping[str, VehicleFigures] = field(default_factory=dict)
     wall_time_s: float | None = None
+    rejected_messages: Mapping[str, Mapping[str, int]] = field(default_factory=dict)
+    """Well-formed messages refused by the trust rules, by reason, per agent and by
+    the leader ("leader")."""
     leader_exit: int | None = None
     plot: str | None = None
     notes: tuple[str, ...] = ()
@@ -132,6 +135,7 @@ class SwarmReport:
             "max_solve_s": {u: _round(g) for u, g in self.max_solve_s.items()},
             "consecutive_overruns": dict(self.overruns),
             "dropped_messages": dict(self.dropped_messages),
+            "rejected_messages": {u: dict(r) for u, r in self.rejected_messages.items()},
             "vehicles": {u: {"setpoints": v.setpoints, "max_gap_s": v.max_gap_s,
                              "failsafes": v.failsafes} for u, v in self.vehicles.items()},
             "wall_time_s": _round(self.wall_time_s),
@@ -166,6 +170,10 @@ class SwarmReport:
         dropped = sum(self.dropped_messages.values())
         if dropped:
             out.append(f"malformed messages dropped: {dropped} ({_per_uav(self.dropped_messages)})")
+        refused = {u: sum(r.values()) for u, r in self.rejected_messages.items() if r}
+        if refused:
+            out.append(f"messages refused by the trust rules: {sum(refused.values())} "
+                       f"({_per_uav(refused)})")
         out.extend(self.notes)
         if self.plot:
             out.append(f"plot: {self.plot}")
@@ -200,6 +208,10 @@ def build_report(
     dropped = {u: s.dropped_message_count for u, s in statuses.items() if s is not None}
     if leader_summary is not None and "dropped_messages" in leader_summary:
         dropped["leader"] = int(leader_summary["dropped_messages"])
+    rejected = {u: {r.reason: r.count for r in s.rejected_by_reason}
+                for u, s in statuses.items() if s is not None}
+    if leader_summary is not None and isinstance(leader_summary.get("rejected"), dict):
+        rejected["leader"] = {str(k): int(v) for k, v in leader_summary["rejected"].items()}
     epochs = len(leader_summary["epochs"]) if leader_summary is not None \
         and "epochs" in leader_summary else len(monitor.routes_by_epoch)
     return SwarmReport(
@@ -219,6 +231,7 @@ def build_report(
         max_solve_s={u: s.max_solve_s for u, s in statuses.items() if s is not None},
         overruns={u: s.consecutive_overruns for u, s in statuses.items() if s is not None},
         dropped_messages=dropped,
+        rejected_messages=rejected,
         vehicles=dict(vehicles or {}),
         wall_time_s=wall_time_s,
         leader_exit=leader_exit,
