@@ -58,13 +58,14 @@ def fixed_attacks(swarm: LocalSwarm) -> list[Message]:
     """The attacks of the issue, against the mission as it is now."""
     m = swarm.monitor
     routes = m.first_routes() or {}
-    epoch = max(m.routes_by_epoch, default=1)
+    epoch = max((e for e in m.routes_by_epoch if e < 10**6), default=1)  # not the forged
     t = now_ns()
     out: list[Message] = []
     for u in UAVS:
-        out.append(Assignment(mission_epoch=INT64_MAX, leader_id="mallory", uav_id=u,
-                              command=Command.LAND, waypoints=(), obstacle_map_version=0,
-                              stamp_ns=t))
+        for forged_epoch in (INT64_MAX, epoch + 1):  # the issue's, and a plausible one
+            out.append(Assignment(mission_epoch=forged_epoch, leader_id="mallory", uav_id=u,
+                                  command=Command.LAND, waypoints=(), obstacle_map_version=0,
+                                  stamp_ns=t))
         out.append(Assignment(mission_epoch=INT64_MAX, leader_id="leader", uav_id=u,
                               command=Command.LAND, waypoints=(), obstacle_map_version=0,
                               stamp_ns=t))
