@@ -48,11 +48,14 @@ async def run_leader(
     log: Callable[[str], None] = print,
     tick_s: float = 0.1,
     clock: Callable[[], float] = time.monotonic,
+    alone_warning_s: float = 10.0,
 ) -> LeaderResult:
     """Lead the mission over `session` until it is complete (then return) or cancelled.
 
     Subscriptions and the liveliness watch feed the core; `tick` runs every `tick_s`
-    and right after every solve; solves run in a worker thread.
+    and right after every solve; solves run in a worker thread. With no zenoh peer or
+    router after `alone_warning_s` (zenoh opens a session whose authentication fails
+    without an error) it says so, once.
     """
     core = LeaderCore(scenario, settings, clock())
     keys = session.keys
@@ -109,9 +112,16 @@ async def run_leader(
     log(f"swarm {session.swarm}, scenario {scenario.name}: {len(scenario.vehicles)} UAVs, "
         f"{len(scenario.waypoints)} waypoints; leader id {settings.leader_id}; "
         "waiting for the fleet")
+    started = clock()
+    warned_alone = False
     try:
         async with asyncio.TaskGroup() as tasks:
             while True:
+                if not warned_alone and clock() - started >= alone_warning_s and \
+                        not session.peers() and not session.routers():
+                    warned_alone = True
+                    log(f"warning: no zenoh peer or router after {alone_warning_s:g} s: "
+                        "check the endpoints, the certificates (or the password)")
                 try:
                     out = core.tick(clock(), time.time_ns())
                 except Exception as exc:  # a bug a message provoked: count it, go on

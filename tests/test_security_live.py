@@ -7,6 +7,7 @@ config in one line."""
 from __future__ import annotations
 
 import asyncio
+import contextlib
 import subprocess
 import sys
 import time
@@ -238,3 +239,27 @@ def test_the_zenoh_configs_of_skein_certs_fly_over_mtls_and_the_acl(tmp_path: Pa
                 leader.close()
 
     run(body, timeout_s=30.0)
+
+
+def test_a_leader_alone_on_the_network_says_so(certs: SwarmCerts) -> None:
+    """A session whose authentication failed opens without an error and with no peer:
+    the leader tells (here: a peer alone on its port)."""
+    from agent.leader import LeaderSettings
+    from agent.leader_runtime import run_leader
+    from tests.test_leader import SCENARIO
+
+    lines: list[str] = []
+
+    async def body() -> None:
+        settings = mtls_settings(certs.ca, certs.certificate("leader"), certs.key("leader"),
+                                 mode="peer", listen=[f"tls/127.0.0.1:{free_local_port()}"])
+        with SwarmSession.open(settings, "demo") as session:
+            task = asyncio.create_task(run_leader(SCENARIO, session, LeaderSettings(),
+                                                  log=lines.append, alone_warning_s=0.3))
+            await eventually(lambda: any("no zenoh peer" in line for line in lines))
+            task.cancel()
+            with contextlib.suppress(asyncio.CancelledError):
+                await task
+
+    run(body, timeout_s=20.0)
+    assert sum("no zenoh peer" in line for line in lines) == 1
