@@ -7,8 +7,9 @@ code 2 on the command line). Relative paths are relative to the config file.
     uav_id: uav1                          # this UAV (a scenario vehicle id)
     scenario: paper-2d.yaml               # map, vehicle limits, dt / horizon / budget
     mavlink_url: udpin://127.0.0.1:14540  # MAVSDK connection URL of the autopilot
-    zenoh: zenoh-peer.json5               # zenoh config file, or an inline mapping
+    zenoh: zenoh-{uav_id}.json5           # zenoh config file ({uav_id} filled in), or a mapping
     swarm: demo                           # swarm name: keys live under skein/<swarm>/
+    leader_id: leader                     # optional: assignments only from this leader id
     recording: out/uav1.mcap              # optional: record every solve (MCAP); never
                                           # overwritten: a restart writes uav1-1.mcap
     time_scale: 1.0                       # optional: the vehicle runs this much faster
@@ -70,6 +71,8 @@ class AgentConfig:
     mavlink_url: str
     zenoh: Path | Mapping[str, Any]
     swarm: str
+    leader_id: str = "leader"
+    """Assignments are followed only from this leader id (agent.trust)."""
     recording: Path | None = None
     time_scale: float = 1.0
     takeoff: bool = True
@@ -162,7 +165,10 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     elif url is _MISSING:
         raise AgentConfigError("mavlink_url", "missing required field (or give --mavlink-url)")
     zenoh = _zenoh(top, base_dir)
+    if isinstance(zenoh, Path) and "{uav_id}" in str(zenoh):  # one file for a fleet
+        zenoh = Path(str(zenoh).replace("{uav_id}", str(file_uav)))
     swarm = top.get("swarm", _identifier)
+    leader_id = top.get("leader_id", _identifier, "leader")
     recording = top.get("recording", _optional(_path(base_dir)), None)
     time_scale = _in_range(positive(top.get("time_scale", as_float, 1.0), "time_scale"),
                            "time_scale", 1e-3, MAX_TIME_SCALE)
@@ -186,7 +192,7 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     top.done()
     return AgentConfig(
         uav_id=str(file_uav), scenario=scenario, mavlink_url=str(url), zenoh=zenoh, swarm=swarm,
-        recording=recording, time_scale=time_scale, takeoff=takeoff,
+        leader_id=leader_id, recording=recording, time_scale=time_scale, takeoff=takeoff,
         takeoff_altitude_m=takeoff_alt, budget_s=budget_s, setpoint_rate_hz=sp_rate,
         state_rate_hz=st_rate, link_timeout_s=link_timeout, connect_timeout_s=connect_timeout,
         recording_max_file_mb=max_file_mb,

@@ -34,6 +34,13 @@ from agent.peers import PeerTable
 from agent.planning_worker import PlanJob, PlanOutcome
 from agent.route import AssignmentOutcome, RouteState
 from agent.setpoint_stream import GapMeter, PlanTrack, compose_setpoint, sanitise_velocity
+from agent.trust import (
+    ObstacleGate,
+    RejectionCounter,
+    check_assignment,
+    check_obstacle,
+    check_stamp,
+)
 from agent.vehicle import SpeedLimits, VehicleTelemetry
 from agent.visit_book import VisitBook
 from comms.messages import (
@@ -46,6 +53,7 @@ from comms.messages import (
     PlannedHorizon,
     PlanStatus,
     RecordingState,
+    RejectionCount,
     UavState,
     WaypointVisited,
 )
@@ -204,6 +212,8 @@ class CoreSettings:
     time_scale: float
     setpoint_rate_hz: float
     link_timeout_s: float
+    leader_id: str = "leader"
+    """Assignments are followed only from this leader (:func:`agent.trust.check_assignment`)."""
 
 
 class AgentCore:
@@ -221,6 +231,9 @@ class AgentCore:
         self.route = RouteState(uav_id, {w.id: w.position for w in scenario.waypoints},
                                 scenario.planning.step.waypoint_tolerance)
         self.peers = PeerTable(uav_id, self.dim, stale_s=max(3.0, 3 * settings.dt_wall_s))
+        self.rejections = RejectionCounter()
+        """Well-formed messages the trust rules refused (:mod:`agent.trust`), by reason."""
+        self._obstacle_gate = ObstacleGate()
         self.known_visits = VisitBook((v.id for v in scenario.vehicles),
                                       (w.id for w in scenario.waypoints))
         enlarged = scenario.enlarged_obstacles()
@@ -307,8 +320,26 @@ class AgentCore:
 
     # ---- messages in -----------------------------------------------------------------
 
-    def on_assignment(self, msg: Assignment, now: float) -> Outbox:
+    def _refused_stamp(self, stamp_ns: int, unix_ns: int | None, what: str) -> bool:
+        """Count and refuse a message stamped in the future (beyond the clock skew); a
+        far-future plan or state would hide every later real one."""
+        if unix_ns is None or (refused := check_stamp(stamp_ns, unix_ns)) is None:
+            return False
+        self.rejections.count(refused, what)
+        return True
+
+    def on_assignment(self, msg: Assignment, now: float, unix_ns: int | None = None
+                      ) -> Outbox:
+        """`unix_ns`: the receiver's Unix clock, for the stamp rule (None: not checked)."""
         out = Outbox(record_received=True)
+        refused = check_assignment(
+            msg, leader_id=self.settings.leader_id,
+            current_epoch=self.route.epoch if self.route.has_assignment else None,
+            now_ns=msg.stamp_ns if unix_ns is None else unix_ns)
+        if refused is not None:
+            self.rejections.count(refused, f"assignment epoch {msg.mission_epoch} "
+                                           f"from {msg.leader_id}")
+            return out
         if msg.uav_id == self.uav_id:
             self.known_visits.note_assignment(msg)  # whatever its epoch: visits are facts
         decision = self.route.apply(msg)
@@ -336,6 +367,15 @@ class AgentCore:
         out.record_received = True
         if msg.obstacle_id in self._known_ids:
             return out
+        if msg.reporter_id != self.settings.leader_id:
+            refused = (self._obstacle_gate.admit(msg.reporter_id, msg.obstacle_id, now)
+                       or check_obstacle(msg, self.dim, self.peers.position_of(msg.reporter_id),
+                                         self.scenario.sensor_range))
+            if refused is not None:
+                self.rejections.count(refused,
+                                      f"obstacle {msg.obstacle_id} from {msg.reporter_id}")
+                return out
+            self._obstacle_gate.accept(msg.reporter_id, msg.obstacle_id)
         try:
             obstacle = polytope_of(msg, self.dim, self.scenario.safety_margin,
                                    self._scenario_obstacles)
@@ -345,18 +385,21 @@ class AgentCore:
         self._learn(obstacle, out)
         return out
 
-    def on_plan(self, msg: PlannedHorizon, now: float) -> Outbox:
-        if msg.uav_id == self.uav_id:
+    def on_plan(self, msg: PlannedHorizon, now: float, unix_ns: int | None = None) -> Outbox:
+        if msg.uav_id == self.uav_id or self._refused_stamp(msg.stamp_ns, unix_ns,
+                                                            f"plan of {msg.uav_id}"):
             return Outbox()
         self.peers.add_plan(msg, now)
         return Outbox(record_received=True)
 
-    def on_state(self, msg: UavState, now: float) -> Outbox:
+    def on_state(self, msg: UavState, now: float, unix_ns: int | None = None) -> Outbox:
         # Not recorded: the peers' states are in their own recordings, and what a solve
         # used of them is in its record (the others' positions).
-        if msg.uav_id != self.uav_id:
+        if msg.uav_id != self.uav_id and not self._refused_stamp(msg.stamp_ns, unix_ns,
+                                                                 f"state of {msg.uav_id}"):
             self.peers.add_state(msg, now)
-            self.known_visits.note_state(msg)
+            # first hand only: a peer's known visits are not relayed (agent.trust)
+            self.known_visits.note_all((msg.uav_id, w) for w in msg.visited_waypoint_ids)
         return Outbox()
 
     def on_visit(self, msg: WaypointVisited, now: float) -> Outbox:
@@ -693,6 +736,8 @@ class AgentCore:
             max_solve_s=capped(c.max_solve_s), max_setpoint_gap_s=capped(self.gap.max_gap_s),
             fallback_count=c.fallbacks, consecutive_overruns=c.consecutive_overruns,
             dropped_message_count=dropped_messages, detail=self.detail[:STATUS_DETAIL_MAX],
+            rejected_by_reason=tuple(RejectionCount(reason=r, count=n)
+                                     for r, n in self.rejections.by_reason().items()),
             recording=recording, recording_write_errors=recording_write_errors,
             foreign_commands=foreign_commands)
 

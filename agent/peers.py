@@ -78,6 +78,11 @@ class PeerTable:
         peer.state, peer.state_rx_s = state, rx_s
         return True
 
+    def position_of(self, uav_id: str) -> tuple[float, ...] | None:
+        """Where a peer's latest state puts it (None if none is held)."""
+        peer = self._peers.get(uav_id)
+        return None if peer is None or peer.state is None else peer.state.position_enu_m
+
     def forget_stale(self, now_s: float) -> list[str]:
         """Drop peers heard of neither way for `stale_s` (receive clock); their ids."""
         gone = [uav for uav, p in self._peers.items()

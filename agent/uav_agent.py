@@ -62,6 +62,7 @@ from agent.peers import PeerTable
 from agent.planning_worker import PlanningWorker, PlanOutcome
 from agent.route import RouteState
 from agent.sdnotify import SdNotifier
+from agent.trust import guarded, make_prescreen
 from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError
 from agent.visit_book import VisitBook
 from comms.codec import DropReason
@@ -130,7 +131,7 @@ class UavAgent:
         self.core = AgentCore(scenario, self.uav_id, CoreSettings(
             dt_wall_s=self.dt_wall_s, budget_s=self.budget_s,
             time_scale=config.time_scale, setpoint_rate_hz=config.setpoint_rate_hz,
-            link_timeout_s=config.link_timeout_s))
+            link_timeout_s=config.link_timeout_s, leader_id=config.leader_id))
         self.worker: PlanningWorker | None = None
         self.session: SwarmSession | None = None
         self.vehicle: MavsdkVehicle | None = None
@@ -205,6 +206,9 @@ class UavAgent:
             _log.info("%s: cost maps ready in %.1f s", self.uav_id, time.perf_counter() - t_maps)
             with SwarmSession.open(self.config.zenoh, self.config.swarm) as session:
                 self.session = session
+                session.decoder.prescreen = make_prescreen(  # cheap trust rules first
+                    self.core.rejections, time.time_ns, leader_id=self.config.leader_id,
+                    current_epoch=self._current_epoch)
                 session.announce_uav(self.uav_id)
                 self._subscribe(session)
                 vehicle = MavsdkVehicle(self.config.mavlink_url, self.limits,
@@ -277,14 +281,18 @@ class UavAgent:
 
     # ---- zenoh -----------------------------------------------------------------------
 
+    def _current_epoch(self) -> int | None:
+        route = self.core.route
+        return route.epoch if route.has_assignment else None
+
     def _subscribe(self, session: SwarmSession) -> None:
-        keys = session.keys
-        session.subscribe(keys.assignment(self.uav_id), self._on_assignment)
-        session.subscribe(keys.obstacle_map(), self._on_obstacle)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), self._on_obstacle)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), self._on_plan)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), self._on_state)
-        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), self._on_visit)
+        keys, safe = session.keys, self.core.rejections  # no message can end the agent
+        session.subscribe(keys.assignment(self.uav_id), guarded(self._on_assignment, safe))
+        session.subscribe(keys.obstacle_map(), guarded(self._on_obstacle, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), guarded(self._on_obstacle, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), guarded(self._on_plan, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), guarded(self._on_state, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), guarded(self._on_visit, safe))
 
     def _publish(self, message: Message) -> None:
         if self.session is None:
@@ -299,7 +307,7 @@ class UavAgent:
 
     def _on_assignment(self, rx: Received) -> None:
         if isinstance(rx.message, Assignment):
-            self._do(self.core.on_assignment(rx.message, self._now()), rx)
+            self._do(self.core.on_assignment(rx.message, self._now(), time.time_ns()), rx)
 
     def _on_obstacle(self, rx: Received) -> None:
         if isinstance(rx.message, ObstacleDiscovered):
@@ -307,11 +315,11 @@ class UavAgent:
 
     def _on_plan(self, rx: Received) -> None:
         if isinstance(rx.message, PlannedHorizon):
-            self._do(self.core.on_plan(rx.message, self._now()), rx)
+            self._do(self.core.on_plan(rx.message, self._now(), time.time_ns()), rx)
 
     def _on_state(self, rx: Received) -> None:
         if isinstance(rx.message, UavState):
-            self._do(self.core.on_state(rx.message, self._now()), rx)
+            self._do(self.core.on_state(rx.message, self._now(), time.time_ns()), rx)
 
     def _on_visit(self, rx: Received) -> None:
         if isinstance(rx.message, WaypointVisited):

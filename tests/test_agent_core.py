@@ -250,14 +250,20 @@ def test_obstacles_seen_reported_and_heard(scenario: Scenario) -> None:
 
     other = _flying(scenario)
     report = replace(reports[0], reporter_id="uav2")
-    heard = other.on_obstacle(report, 1.0)
+    unplaced = other.on_obstacle(report, 1.0)  # no state of uav2 yet: cannot be checked
+    assert not unplaced.replan and other.rejections.by_reason() == {"obstacle_out_of_range": 1}
+    other.on_state(UavState(uav_id="uav2", stamp_ns=1, mission_epoch=1, mode=AgentMode.FLYING,
+                            position_enu_m=(22.0, 8.0), velocity_enu_m_s=(0.0, 0.0),
+                            next_waypoint_index=0, next_waypoint_id=None,
+                            visited_waypoint_ids=()), 1.0)
+    heard = other.on_obstacle(report, 1.5)
     assert heard.replan and heard.record_received and heard.dropped is None
-    own = other.on_obstacle(reports[0], 1.0)
+    own = other.on_obstacle(reports[0], 1.5)
     assert not own.record_received and not own.replan
     bad = replace(report, obstacle_id="new",
                   geometry=BoxGeometry(min_enu_m=(0.0, 0.0), max_enu_m=(0.0, 1.0)))
-    refused = other.on_obstacle(bad, 1.0)
-    assert refused.dropped is not None and "new" in refused.dropped and not refused.replan
+    refused = other.on_obstacle(bad, 2.5)
+    assert not refused.replan and other.rejections.by_reason()["obstacle_bad_shape"] == 1
 
 
 def test_peer_messages_feed_the_plans_and_the_visit_book(scenario: Scenario) -> None:
@@ -314,3 +320,22 @@ def test_a_failed_recording_write_stops_recording_not_the_flight(
     recorder.visit("uav1", "wp1", 1.0, 3)  # no more writes, no more errors
     recorder.close()
     assert (tmp_path / "rec" / "uav1.mcap").stat().st_size > 0
+
+
+def test_a_far_future_plan_does_not_hide_later_real_ones(scenario: Scenario) -> None:
+    core = _flying(scenario)
+    now_ns = 10 * 10**9
+
+    def plan(stamp_ns: int) -> PlannedHorizon:
+        positions = np.array([[0.0, 40.0 - k] for k in range(9)])
+        return PlannedHorizon.from_arrays(
+            positions_enu_m=positions, velocities_enu_m_s=np.zeros_like(positions),
+            uav_id="uav2", stamp_ns=stamp_ns, mission_epoch=1, plan_step=0, dt_s=1.0,
+            status=PlanStatus.OPTIMAL)
+
+    assert not core.on_plan(plan(now_ns + 3600 * 10**9), 0.5, now_ns).record_received
+    assert core.on_plan(plan(now_ns), 0.5, now_ns).record_received
+    assert core.on_plan(plan(now_ns + 10**8), 0.6, now_ns + 10**8).record_received
+    assert core.rejections.by_reason() == {"future_stamp": 1}
+    job, _ = core.plan_job(1.0, 10.1, _tel(), busy=False, submitted_s=0.0)
+    assert job is not None and [o.id for o in job.others] == ["uav2"]
