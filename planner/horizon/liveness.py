@@ -82,7 +82,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from planner.horizon.limits import directions
-from planner.horizon.model import StepModel
+from planner.horizon.model import StepMode, StepModel
 from planner.horizon.reference import Reference
 from planner.horizon.sparse import INF, Assembled
 from planner.horizon.types import MilpSize, StepInput
@@ -98,7 +98,7 @@ def promised_step(inp: StepInput, model: StepModel, ref: Reference | None) -> in
     was for the same w1 and the witness passes within ``3 ε`` then (the measured state
     differs from the planned one by centimetres). Only where ``g_k`` columns exist.
     """
-    if model.milp is None or model.mode == "single" or ref is None:
+    if model.milp is None or model.mode == StepMode.SINGLE or ref is None:
         return -1
     ks = np.flatnonzero(model.g >= 0)
     if ks.size == 0:

@@ -51,6 +51,7 @@ Objective (eq. 21 made consistent, in seconds of remaining mission):
 from __future__ import annotations
 
 from dataclasses import dataclass, field
+from enum import StrEnum
 
 import numpy as np
 from numpy.typing import NDArray
@@ -118,7 +119,7 @@ class StepModel:
     milp: Assembled | None
     infeasible: str
     """Why the MILP cannot have a solution (found while building), '' otherwise."""
-    mode: str
+    mode: StepMode
     """'final', 'switch' (w1 then w2) or 'single' (w1 only, not final)."""
     dim: int
     horizon: int
@@ -163,7 +164,7 @@ def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes,
     e = np.zeros(0, dtype=np.int64)
     none = -np.ones((n + 1, d), dtype=np.int64)
     return StepModel(
-        milp=None, infeasible=reason, mode="single", dim=d, horizon=n, dt=inp.options.dt,
+        milp=None, infeasible=reason, mode=StepMode.SINGLE, dim=d, horizon=n, dt=inp.options.dt,
         p0=inp.position, v0=inp.velocity, w1=inp.goals[0].position, reach=reach, P=none,
         V=none.copy(), Acc=-np.ones((n, d), dtype=np.int64),
         S=-np.ones((n, d), dtype=np.int64), L=-1, g=-np.ones(n + 1, dtype=np.int64),
@@ -174,10 +175,19 @@ def _infeasible(inp: StepInput, reason: str, reach: ReachBoxes,
     )
 
 
-def step_mode(inp: StepInput) -> str:
+class StepMode(StrEnum):
+    """What the horizon aims at (formulation.md §3): one waypoint, the switch from w1 to
+    w2 within the horizon, or the route's last waypoint (arrive and stop)."""
+
+    SINGLE = "single"
+    SWITCH = "switch"
+    FINAL = "final"
+
+
+def step_mode(inp: StepInput) -> StepMode:
     if inp.final:
-        return "final"
-    return "switch" if len(inp.goals) == 2 else "single"
+        return StepMode.FINAL
+    return StepMode.SWITCH if len(inp.goals) == 2 else StepMode.SINGLE
 
 
 @dataclass(frozen=True)
@@ -185,7 +195,7 @@ class _Step:
     """What every section of the build reads: the input, its mode and search boxes."""
 
     inp: StepInput
-    mode: str
+    mode: StepMode
     eps_goal: float
     """The planning tolerance of the goals' ε-boxes."""
     reach: ReachBoxes
@@ -244,7 +254,7 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
     L = _add_line_column_and_altitude(B, st, P)
     sigma_cols = _add_floor_recovery(B, st, P)
     g = _add_goal_reach(B, st, P, V)
-    if st.mode == "switch" and (g >= 0).any():
+    if st.mode == StepMode.SWITCH and (g >= 0).any():
         _add_second_arrival(B, P, g, inp.goals[1].position, st.reach, st.eps_goal, st.o.dt,
                             st.o.prune)
     cp = _add_cost_points(B, st, g)
@@ -345,14 +355,14 @@ def _add_goal_reach(B: SparseBuilder, st: _Step, P: IntArray, V: IntArray) -> In
     n, h, d, w1 = st.n, st.o.dt, st.d, st.w1
     reach = st.reach
     g = -np.ones(n + 1, dtype=np.int64)
-    if st.mode == "single":
+    if st.mode == StepMode.SINGLE:
         return g
     ks = np.arange(1, n + 1)
     ok = steps_near(reach, w1, st.eps_goal)[1:]
     if not st.o.prune:
         ok[:] = True
     kk = ks[ok]
-    if st.mode == "switch":
+    if st.mode == StepMode.SWITCH:
         gcost = np.full(kk.size, -inp.route_distance / lim.v_max)
         B.offset += inp.route_distance / lim.v_max
     else:
@@ -375,7 +385,7 @@ def _add_goal_reach(B: SparseBuilder, st: _Step, P: IntArray, V: IntArray) -> In
     ir = np.tile(np.arange(d), j.size)
     m = M[jr, ir]
     gap = np.abs(jr[:, None] - k_of[None, :]) * h * lim.v_max
-    if st.mode == "final":
+    if st.mode == StepMode.FINAL:
         gap = np.where(k_of[None, :] <= jr[:, None], 0.0, gap)
     coef = m[:, None] - np.minimum(gap, m[:, None])  # RHS = ε + m - Σ g_k coef_k
     c = np.column_stack([P[jr, ir], full((jr.size, n_g), g_cols, np.int64)])
@@ -383,7 +393,7 @@ def _add_goal_reach(B: SparseBuilder, st: _Step, P: IntArray, V: IntArray) -> In
     B.add_rows(c, vals, -INF, w1[ir] + st.eps_goal + m)
     vals = np.column_stack([-np.ones_like(m), coef])
     B.add_rows(c, vals, -INF, -w1[ir] + st.eps_goal + m)
-    if st.mode == "final":  # at rest at N once there
+    if st.mode == StepMode.FINAL:  # at rest at N once there
         vbar = np.maximum(np.abs(reach.v_lo[n]), np.abs(reach.v_hi[n]))
         c = np.column_stack([V[n], full((d, n_g), g_cols, np.int64)])
         vals = np.column_stack([np.ones(d), np.repeat(vbar[:, None], n_g, axis=1)])
@@ -410,7 +420,7 @@ def _add_cost_points(B: SparseBuilder, st: _Step, g: IntArray) -> _CostPoints:
     n, d, w1, reach = st.n, st.d, st.w1, st.reach
     obs = inp.obstacles
     mode = st.mode
-    maps = [inp.goals[0].cost_map] if mode != "switch" else [g_.cost_map for g_ in inp.goals]
+    maps = [inp.goals[0].cost_map] if mode != StepMode.SWITCH else [g_.cost_map for g_ in inp.goals]
     all_pts = [m_.points[np.isfinite(m_.costs)] for m_ in maps] + [w1[None, :]]
     big_lo = np.minimum(reach.p_lo[n], np.min(np.vstack(all_pts), axis=0))
     big_hi = np.maximum(reach.p_hi[n], np.max(np.vstack(all_pts), axis=0))
@@ -446,14 +456,14 @@ def _add_cost_points(B: SparseBuilder, st: _Step, g: IntArray) -> _CostPoints:
     lam_col = B.add_cols(n_lam, 0.0, 1.0, integer=True)
     g_cols = g[g >= 0]
     n_g = g_cols.size
-    if mode == "switch":
+    if mode == StepMode.SWITCH:
         m1 = lam_map == 0
         B.add_rows(np.concatenate([lam_col[m1], g_cols])[None, :], 1.0, 1.0, 1.0)
         B.add_rows(np.concatenate([lam_col[~m1], g_cols])[None, :],
                    np.concatenate([np.ones((~m1).sum()), -np.ones(n_g)])[None, :], 0.0, 0.0)
     else:
         B.add_rows(np.concatenate([lam_col, g_cols])[None, :], 1.0, 1.0, 1.0)
-    final_g = mode == "final" and n_g > 0
+    final_g = mode == StepMode.FINAL and n_g > 0
     x_lo = np.min(lam_x, axis=0)
     x_hi = np.max(lam_x, axis=0)
     if final_g:
@@ -481,7 +491,7 @@ def _add_terminal_line(B: SparseBuilder, st: _Step, L: int, P: IntArray, g: IntA
     n, d = st.n, st.d
     g_cols = g[g >= 0]
     n_g = g_cols.size
-    final_g = st.mode == "final" and n_g > 0
+    final_g = st.mode == StepMode.FINAL and n_g > 0
     Ul = directions(d, st.o.speed_sides)
     m_line = float(np.linalg.norm(np.maximum(cp.x_hi, st.reach.p_hi[n])
                                   - np.minimum(cp.x_lo, st.reach.p_lo[n])))
@@ -654,7 +664,7 @@ def _add_second_arrival(B: SparseBuilder, P: IntArray, g: IntArray, w2: FloatArr
 
 
 def _add_goal_bounds(
-    B: SparseBuilder, mode: str, U: FloatArray, L: int, C: int, pn: IntArray, g: IntArray,
+    B: SparseBuilder, mode: StepMode, U: FloatArray, L: int, C: int, pn: IntArray, g: IntArray,
     inp: StepInput, reach: ReachBoxes,
 ) -> None:
     """Valid inequalities that make the LP relaxation see the distance still to go.
@@ -686,7 +696,7 @@ def _add_goal_bounds(
         cols = np.column_stack([full((nu, pn.size), pn, np.int64), g_c])
         vals = np.column_stack([U, m_u[:, None] - r[None, :]])
         B.add_rows(cols, vals, -INF, U @ w1 + e_u + m_u)
-    if mode == "switch":
+    if mode == StepMode.SWITCH:
         w2 = goals[1]
         dist = inp.route_distance
         # Σλ¹ = 1 - G, Σλ² = G: the goal of the chosen map is w1 + G (w2 - w1).
@@ -695,7 +705,7 @@ def _add_goal_bounds(
         vals = np.column_stack([base_v, np.full((nu, n_g), -dist)])
         B.add_rows(np.column_stack([base_c, g_c]), vals, U @ w2 - dist, INF)
         return
-    if mode == "final" and n_g:
+    if mode == StepMode.FINAL and n_g:
         n = inp.options.horizon
         m_g = box_max_dot(U, np.broadcast_to(w1 - reach.p_hi[n], U.shape),
                           np.broadcast_to(w1 - reach.p_lo[n], U.shape))
@@ -723,10 +733,10 @@ def unpruned_size(inp: StepInput) -> MilpSize:
     faces = obs.n_faces
     sum_f = int(faces.sum())
     rec_obs = inside_depth(obs, p0) > EPS if n_obs else np.zeros(0, dtype=bool)
-    maps = [inp.goals[0].cost_map] if mode != "switch" else [g.cost_map for g in inp.goals]
+    maps = [inp.goals[0].cost_map] if mode != StepMode.SWITCH else [g.cost_map for g in inp.goals]
     n_lam = sum(max(1, int(np.isfinite(m.costs).sum())) for m in maps)
-    n_g = 0 if mode == "single" else n
-    n_h = n - 1 if mode == "switch" else 0  # w2 arrival at steps 2..N (after w1)
+    n_g = 0 if mode == StepMode.SINGLE else n
+    n_h = n - 1 if mode == StepMode.SWITCH else 0  # w2 arrival at steps 2..N (after w1)
     n_alt = n if d == 3 and o.altitude_weight > 0.0 else 0  # e_k >= z_k - z_α
     cont = (3 * n * d + (n * d if o.smoothing > 0 else 0) + 1 + (n if floor_rec else 0) + d + 1
             + n_alt)
@@ -743,10 +753,11 @@ def unpruned_size(inp: StepInput) -> MilpSize:
     binaries = n_g + n_h + n_lam + (n + n_test) * sum_f + uav_bin
     ns = polygon_rows(d, o.speed_sides, 1.0)[0].shape[0]
     na = polygon_rows(d, o.accel_sides, 1.0)[0].shape[0]
-    reach_rows = {"single": 0, "switch": 2 * d * n, "final": 2 * d * n + 2 * d}[mode]
+    reach_rows = {StepMode.SINGLE: 0, StepMode.SWITCH: 2 * d * n,
+                 StepMode.FINAL: 2 * d * n + 2 * d}[mode]
     obs_rows = (n + n_test) * (2 * sum_f + n_obs)
     rows = (2 * n * d + n * ns + n * na + (2 * n * d if o.smoothing > 0 else 0) + reach_rows
-            + (2 if mode == "switch" else 1) + ns * (3 if mode == "switch" else 2)
+            + (2 if mode == StepMode.SWITCH else 1) + ns * (3 if mode == StepMode.SWITCH else 2)
             + (ns if n_g else 0) + d + 1
             + (n if floor_rec else 0) + obs_rows
             + uav_rows + (1 + n_h * (2 * d + 1) if n_h else 0) + n_alt)
@@ -792,7 +803,7 @@ def decode(model: StepModel, x: FloatArray) -> Decoded:
         if lv.max() > 0.5:
             lam_index = int(np.argmax(lv))
             cp = model.lam_x[lam_index].copy()
-    if model.mode == "final" and reach >= 1:
+    if model.mode == StepMode.FINAL and reach >= 1:
         lam_index = -1
         cp = model.w1.copy()
     sep = model.sep

@@ -26,7 +26,7 @@ import numpy as np
 from numpy.typing import NDArray
 
 from planner.horizon.brake import safe_rollout
-from planner.horizon.model import KIND_LOS, KIND_TRAJ, StepModel
+from planner.horizon.model import KIND_LOS, KIND_TRAJ, StepMode, StepModel
 from planner.horizon.reference import Reference
 from planner.horizon.types import StepInput, WarmStart
 
@@ -160,9 +160,9 @@ def los_ok(model: StepModel, p_n: FloatArray, cands: IntArray) -> NDArray[np.boo
 def choose_cost_point(model: StepModel, inp: StepInput, ref_pos: FloatArray, reached: bool
                       ) -> int:
     """Row of ``model.lam_*`` for the warm start (-1: none, i.e. arrived at a final w1)."""
-    if model.mode == "final" and reached:
+    if model.mode == StepMode.FINAL and reached:
         return -1
-    want_map = 1 if (model.mode == "switch" and reached) else 0
+    want_map = 1 if (model.mode == StepMode.SWITCH and reached) else 0
     cands = np.flatnonzero(model.lam_map == want_map)
     if cands.size == 0:
         return -1
@@ -191,7 +191,7 @@ def reach_choice(model: StepModel, ref_pos: FloatArray, eps: float,
     previous plan's reach step shifted by one (the completion LP moves the positions
     the few centimetres the measured state differs by), when it was for the same w1.
     """
-    if model.mode == "single":
+    if model.mode == StepMode.SINGLE:
         return -1
     ks = np.flatnonzero(model.g >= 0)
     if ks.size == 0:
@@ -224,7 +224,8 @@ def warm_start_values(model: StepModel, inp: StepInput, ref: Reference
     k_reach = reach_choice(model, pos, inp.options.planning_tolerance(inp.limits.a_max), inp.warm,
                            inp.goals[0].cost_map.digest)
     lam = choose_cost_point(model, inp, pos, k_reach >= 1)
-    x_opt = model.lam_x[lam] if lam >= 0 else (model.w1 if model.mode == "final" else None)
+    x_opt = (model.lam_x[lam] if lam >= 0
+             else (model.w1 if model.mode == StepMode.FINAL else None))
     prefer = None if inp.warm is None else previous_faces(inp.warm, inp.obstacles.keys,
                                                            model.horizon)
     faces = pick_faces(model, pos, x_opt, prefer)
