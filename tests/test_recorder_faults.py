@@ -251,9 +251,11 @@ def test_unwritable_recording_path_is_one_line_at_agent_start(tmp_path: Path) ->
         "mavlink_url": "udpin://127.0.0.1:1", "zenoh": {"mode": "peer"}, "swarm": "s",
         "recording": str(blocker / "rec" / "{uav_id}.mcap"),
     }))
-    proc = subprocess.run([sys.executable, "-m", "agent.cli", "agent", "--config", str(config)],
+    proc = subprocess.run([sys.executable, "-m", "agent.cli", "agent", "--config", str(config),
+                           "--insecure"],
                           capture_output=True, text=True, timeout=60, cwd=REPO)
-    lines = proc.stderr.strip().splitlines()
+    # --insecure (a plain zenoh config, no certificates here) says so on one warning line
+    lines = [x for x in proc.stderr.strip().splitlines() if not x.startswith("warning: ")]
     assert proc.returncode == 2, proc.stderr
     assert len(lines) == 1 and lines[0].startswith("error: recording: cannot write in "), lines
     assert "Traceback" not in proc.stderr
