@@ -16,6 +16,14 @@ the cost point to reach towards. Slack makes it always feasible unless the
 initial velocity itself cannot be brought within the limits; then the caller
 brakes. The result is rolled out again with :func:`~planner.horizon.brake.safe_rollout`
 so dynamics and limits hold exactly whatever OSQP's tolerance.
+
+What the corridor plan guarantees is checked on those rolled-out positions, not
+taken from the slack (:func:`plan_conflict`): every segment stays out of every
+(enlarged) obstacle the vehicle is not already inside, and the relative segment
+to every other UAV stays out of its ``d_sep`` box (between samples too). When the
+soft faces had to give (no such plan in this corridor: a vehicle too fast to stop
+before a wall, a peer it cannot dodge), the plan says what it would hit in
+``CorridorPlan.conflict`` and the caller brakes instead.
 """
 
 from __future__ import annotations
@@ -27,8 +35,10 @@ import osqp
 import scipy.sparse as sp
 from numpy.typing import NDArray
 
+from planner.geometry import EPS
 from planner.horizon.brake import safe_rollout
 from planner.horizon.limits import polygon_rows
+from planner.horizon.prune import boxes_overlap, inside_depth, segments_hit
 from planner.horizon.types import StepInput
 
 FloatArray = NDArray[np.float64]
@@ -63,6 +73,8 @@ class CorridorPlan:
     status: str
     run_time: float
     """OSQP's own setup + solve time [s]."""
+    conflict: str = ""
+    """What the rolled-out plan would hit (:func:`plan_conflict`); empty when it is safe."""
 
 
 def _floors(inp: StepInput, z_floor: FloatArray | None, n: int) -> FloatArray | None:
@@ -204,4 +216,49 @@ def corridor_plan(inp: StepInput, ref_pos: FloatArray, faces: CorridorFaces,
     pos, vel, acc = safe_rollout(p0, v0, acc, lim, h)
     slack = float(np.sum(np.maximum(x[nv:], 0.0)))
     run_time = float(getattr(res.info, "setup_time", 0.0) + getattr(res.info, "solve_time", 0.0))
-    return CorridorPlan(pos, vel, acc, slack, status, run_time)
+    return CorridorPlan(pos, vel, acc, slack, status, run_time, plan_conflict(inp, pos))
+
+
+def plan_conflict(inp: StepInput, pos: FloatArray, tol: float = EPS) -> str:
+    """What the plan ``pos`` (N+1, d) runs into; empty when nothing.
+
+    A segment ``p_k -> p_{k+1}`` entering the interior of an obstacle the vehicle is
+    not already inside, or the relative segment ``p - q`` to another UAV's plan
+    entering the open box ``|.|_∞ < d_sep`` (both move linearly between samples),
+    unless that UAV is already that close at ``k = 0``.
+    """
+    obs = inp.obstacles
+    if len(obs):
+        inside = inside_depth(obs, pos[0]) > tol
+        seg_lo = np.minimum(pos[:-1], pos[1:])
+        seg_hi = np.maximum(pos[:-1], pos[1:])
+        si, oi = np.nonzero(boxes_overlap(seg_lo, seg_hi, obs.lo, obs.hi) & ~inside[None, :])
+        hit = segments_hit(obs, oi, pos[si], pos[si + 1], tol)
+        if hit.any():
+            j = int(np.flatnonzero(hit)[0])
+            return f"enters obstacle {obs.keys[int(oi[j])]!r} on segment {int(si[j])}"
+    if inp.d_sep > 0.0:
+        for other in inp.others:
+            m = min(pos.shape[0], other.positions.shape[0])
+            rel = pos[:m] - other.positions[:m]
+            if m < 2 or float(np.max(np.abs(rel[0]))) < inp.d_sep:
+                continue
+            k = _first_box_entry(rel[:-1], rel[1:], inp.d_sep - tol)
+            if k >= 0:
+                return f"comes within d_sep of {other.id!r} on segment {k}"
+    return ""
+
+
+def _first_box_entry(p: FloatArray, q: FloatArray, r: float) -> int:
+    """First ``s`` whose segment ``p[s] -> q[s]`` meets the open box ``|x|_∞ < r``; else -1."""
+    d = q - p
+    with np.errstate(divide="ignore", invalid="ignore"):
+        t1 = (-r - p) / d
+        t2 = (r - p) / d
+    moving = d != 0.0
+    lo = np.where(moving, np.minimum(t1, t2), np.where(np.abs(p) < r, -np.inf, np.inf))
+    hi = np.where(moving, np.maximum(t1, t2), np.where(np.abs(p) < r, np.inf, -np.inf))
+    t_lo = np.maximum(np.max(lo, axis=1), 0.0)
+    t_hi = np.minimum(np.min(hi, axis=1), 1.0)
+    hit = np.flatnonzero(t_lo < t_hi)
+    return int(hit[0]) if hit.size else -1

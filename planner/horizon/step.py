@@ -13,8 +13,11 @@ Order of resort (architecture.md):
    floors (:mod:`planner.horizon.floors`), a model HiGHS proves infeasible is built
    and solved again without them, in what is left of the budget.
 2. No solution (infeasible, or nothing by the limit): the OSQP QP on the corridor
-   of the shifted previous binaries (:mod:`planner.horizon.corridor`): ``CORRIDOR``.
-3. That fails too: brake along ``-v`` to a stop: ``BRAKE``.
+   of the shifted previous binaries (:mod:`planner.horizon.corridor`): ``CORRIDOR``,
+   only when its rolled-out plan keeps out of every obstacle and every other UAV's
+   ``d_sep`` box (:func:`~planner.horizon.corridor.plan_conflict`).
+3. That fails too, or the corridor plan would hit something: brake along ``-v`` at
+   ``a_max`` to a stop: ``BRAKE``; the note says why.
 
 Whatever the resort, the plan is checked finite and the setpoint is clipped to
 the limits last (:func:`~planner.horizon.brake.sanitise_setpoint`).
@@ -215,6 +218,11 @@ def _fallback(inp: StepInput, model: StepModel, ref: Reference | None, run: Milp
         x_goal = inp.goals[0].position
     cp = corridor_plan(inp, ref.positions, faces, x_goal, track, model.z_floor)
     qp_s = None
+    if cp is not None and cp.conflict:
+        # No plan in this corridor keeps clear from here: say so, and brake.
+        qp_s = cp.run_time
+        note = f"{note}; corridor plan {cp.conflict}" if note else f"corridor plan {cp.conflict}"
+        cp = None
     if cp is not None and np.all(np.isfinite(cp.positions)):
         status = PlanStatus.CORRIDOR
         pos, vel, acc = cp.positions, cp.velocities, cp.accelerations
@@ -225,7 +233,9 @@ def _fallback(inp: StepInput, model: StepModel, ref: Reference | None, run: Milp
         status = PlanStatus.BRAKE
         pos, vel, acc = brake_plan(inp.position, inp.velocity, lim, o.dt, o.horizon)
         recovery = 0.0
-        note = f"{note}; corridor QP failed" if note else "corridor QP failed"
+        if qp_s is None:
+            note = f"{note}; corridor QP failed" if note else "corridor QP failed"
+        note = f"{note}: braking"
     kind, slot, item, face = pairs
     tr = kind == KIND_TRAJ
     ua = kind == KIND_UAV
