@@ -214,11 +214,17 @@ def test_warm_start_is_accepted_by_highs() -> None:
 def test_unreachable_or_overspeed_states_fall_back_within_limits() -> None:
     obs, goal, cm = wall_world()
     g = (GoalSpec(goal, cm),)
-    # Heading into the wall too fast to stop outside its margin: no MILP solution.
+    # Heading into the wall too fast to stop outside its margin: no MILP solution, and
+    # no corridor plan keeps out of the margin either (the old corridor plan flew 2 m
+    # into it and out the far side): it says so and brakes at a_max.
     res = plan_step(StepInput(np.array([7.0, 0.0]), np.array([4.9, 0.0]), LIM, g, obs,
                               final=True))
-    assert res.status == PlanStatus.CORRIDOR
-    assert res.setpoint.velocity[0] < 4.9  # braking
+    assert res.status == PlanStatus.BRAKE
+    assert "enters obstacle 'wall'" in res.note and res.note.endswith("braking")
+    np.testing.assert_allclose(res.setpoint.velocity, [4.9 - LIM.a_max, 0.0], atol=1e-6)
+    # Stopped after its (sampled) braking distance, (4.9 + 2.4) / 2 + 2.4 / 2 m: not
+    # through the wall.
+    assert res.positions[:, 0].max() == pytest.approx(7.0 + 3.65 + 1.2, abs=1e-6)
     # Far over the speed limit: nothing but braking fits.
     res = plan_step(StepInput(np.array([-20.0, 0.0]), np.array([30.0, 0.0]), LIM, g, obs,
                               final=True))
