@@ -6,7 +6,7 @@ the fast planner tests then run in that copy and must fail. A replacement whose
 original text is no longer in the source fails loudly: the mutant must be
 brought up to date with the code, not silently skipped.
 
-    .venv/bin/python bench/mutants.py [--only NAME ...] [--json OUT]
+    .venv/bin/python bench/mutants.py [--only NAME ...] [--tests PATH ...] [--json OUT]
 
 Prints a table (mutant, killed, by which test, seconds) and writes JSON (default
 bench/results/mutants.json). Exit status 1 when a mutant survives.
@@ -114,6 +114,8 @@ def _first_failure(out: str) -> str:
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     ap.add_argument("--only", nargs="*", help="mutant names to run (default: all)")
+    ap.add_argument("--tests", nargs="*", default=list(FAST_TESTS),
+                    help="pytest arguments selecting the tests (default: the fast subset)")
     ap.add_argument("--json", type=Path, default=ROOT / "bench" / "results" / "mutants.json")
     args = ap.parse_args(argv)
     chosen = [m for m in MUTANTS if not args.only or m.name in args.only]
@@ -130,7 +132,8 @@ def main(argv: list[str] | None = None) -> int:
                                cwd=base, capture_output=True, text=True, check=True)
         if not check.stdout.strip().startswith(str(base)):
             raise SystemExit(f"the copy's planner is not the one imported: {check.stdout}")
-        rc, out, secs = _run_tests(base, FAST_TESTS)
+        tests = tuple(args.tests)
+        rc, out, secs = _run_tests(base, tests)
         if rc != 0:
             raise SystemExit(f"the fast tests fail without any mutant:\n{out[-3000:]}")
         print(f"{'unmutated':28s} {'passes':8s} {secs:6.1f} s")
@@ -138,7 +141,7 @@ def main(argv: list[str] | None = None) -> int:
             copy = Path(tmp) / m.name
             shutil.copytree(base, copy)
             _apply(copy, m)
-            rc, out, secs = _run_tests(copy, FAST_TESTS)
+            rc, out, secs = _run_tests(copy, tests)
             killed = rc != 0
             by = _first_failure(out)
             rows.append({"mutant": m.name, "file": m.path, "why": m.why, "killed": killed,
@@ -146,7 +149,7 @@ def main(argv: list[str] | None = None) -> int:
             print(f"{m.name:28s} {'killed' if killed else 'SURVIVED':8s} {secs:6.1f} s  {by}")
             shutil.rmtree(copy)
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"tests": list(FAST_TESTS), "mutants": rows}, indent=2))
+    args.json.write_text(json.dumps({"tests": list(tests), "mutants": rows}, indent=2))
     survived = [r["mutant"] for r in rows if not r["killed"]]
     if survived:
         print(f"survived: {', '.join(survived)}")

@@ -3,6 +3,15 @@
 Random states around obstacles include states inside an obstacle's margin and
 inside the obstacle itself, speeds at (and beyond) the limit heading into a
 wall, plans with no feasible solution, other UAVs too close, and zero budgets.
+Whatever the resort, its plan keeps what that resort guarantees
+(``tests/resort_checks.py``): the MILP's and the corridor's keep out of every
+obstacle and peer box, the brake slows at ``a_max``. And the fallbacks stay the
+exception: with a budget no solve reaches, at most :data:`FALLBACK_CEILING` of
+random states need one (a MILP that lost its obstacle avoidance hands most of its
+plans to the fallback: its plans fail the final collision check).
+
+The number of examples follows the hypothesis profile (``tests/hypothesis_profiles.py``):
+random in CI, ten times as many with ``--hypothesis-profile nightly``.
 """
 
 from __future__ import annotations
@@ -11,7 +20,7 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from hypothesis import HealthCheck, given, settings
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from planner.geometry import any_contains, box, polytope
@@ -25,6 +34,8 @@ from planner.horizon import (
     VehicleLimits,
     plan_step,
 )
+from tests.hypothesis_profiles import examples
+from tests.resort_checks import resort_error
 from tests.test_horizon_helpers import cost_map, path_distance, plan_is_free
 
 LIM2 = VehicleLimits(5.0, 2.5)
@@ -75,13 +86,14 @@ def _check(res, inp: StepInput, lim: VehicleLimits) -> None:
         if not any_contains(inp.obstacles.polytopes, inp.position):
             assert plan_is_free(inp.obstacles, res.positions)
         assert res.objective is not None and math.isfinite(res.objective)
+    # Every resort, the fallbacks included: what it guarantees holds on its plan.
+    assert resort_error(res, inp) == "", f"{res.status.value}: {res.note}"
 
 
 BUDGETS = st.sampled_from([0.0, 0.002, 0.05, 1.0])
 
 
-@settings(max_examples=40, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(100))
 @given(x=st.floats(-5, 40), y=st.floats(-20, 25), speed=st.floats(0, 1.6),
        heading=st.floats(-math.pi, math.pi), budget=BUDGETS, final=st.booleans(),
        other=st.booleans())
@@ -100,8 +112,7 @@ def test_any_2d_state_gives_a_safe_setpoint(x: float, y: float, speed: float, he
     _check(plan_step(inp), inp, LIM2)
 
 
-@settings(max_examples=12, deadline=None, derandomize=True,
-          suppress_health_check=[HealthCheck.too_slow])
+@settings(max_examples=examples(30))
 @given(x=st.floats(0, 30), y=st.floats(-12, 12), z=st.floats(0.0, 15.0),
        speed=st.floats(0, 1.3), heading=st.floats(-math.pi, math.pi),
        climb=st.floats(-1, 1), budget=BUDGETS)
@@ -126,7 +137,52 @@ def test_a_wall_dead_ahead_at_full_speed() -> None:
     wall = obs.polytopes[0]
     for gap in (0.5, 2.0, 4.0, 8.0):
         p0 = np.array([wall.lo[0] - gap, 0.0])
-        inp = StepInput(p0, np.array([LIM2.v_max, 0.0]), LIM2, goals[:1], obs, final=True)
+        inp = StepInput(p0, np.array([LIM2.v_max, 0.0]), LIM2, goals[:1], obs, final=True,
+                        budget=30.0)
         res = plan_step(inp)
         _check(res, inp, LIM2)
-        assert res.setpoint.velocity[0] < LIM2.v_max  # it never keeps charging at the wall
+        # The plan itself (not the sanitiser, which would clip anything) is within the
+        # limits, and it never keeps charging at the wall: braking or turning from the
+        # first step on.
+        np.testing.assert_allclose(res.setpoint.velocity, res.velocities[1], atol=1e-6)
+        assert res.velocities[1][0] <= LIM2.v_max - 0.5 * LIM2.a_max * inp.options.dt
+        # Closer than the braking distance (5 m here) to the margin, nothing keeps out:
+        # it says so and brakes; farther, the MILP turns away in time.
+        assert (res.status is PlanStatus.BRAKE) == (gap < 5.0), res.note
+
+
+FALLBACK_CEILING = 0.15
+"""Of random states (at most the speed limit, anywhere around the obstacles, a peer
+close by or not), the share that may need the corridor or the brake when the solve
+is not cut short. Measured: about 2 % (1 of 60 with two seeds); a MILP without its
+obstacle avoidance needs a fallback for most of them."""
+
+SHARE_STATES = 30
+
+
+@settings(max_examples=examples(2))
+@given(seed=st.integers(0, 2**32 - 1))
+def test_fallbacks_stay_the_exception(seed: int) -> None:
+    """The MILP answers for all but a few states: the fallback is not doing its job."""
+    obs, goals, d12 = world2d()
+    rng = np.random.default_rng(seed)
+    fallbacks = []
+    for _ in range(SHARE_STATES):
+        p0 = np.array([rng.uniform(-5, 40), rng.uniform(-20, 25)])
+        v0 = rng.uniform(0.0, 1.0) * LIM2.v_max * _unit(rng.uniform(-math.pi, math.pi))
+        final = bool(rng.random() < 0.5)
+        others = ()
+        if rng.random() < 0.5:
+            q = p0 + np.array([3.0, -2.0]) + np.outer(np.arange(11.0), [0.0, 1.5])
+            others = (OtherPlan("other", q),)
+        # A loose gap: HiGHS stops at its first good plan, so no solve is cut short by
+        # its (unreachable) budget and the count does not depend on the machine.
+        inp = StepInput(p0, v0, LIM2, goals[:1] if final else goals, obs,
+                        route_distance=0.0 if final else d12, final=final, others=others,
+                        d_sep=4.0, options=StepOptions(mip_rel_gap=0.5), budget=30.0)
+        res = plan_step(inp)
+        _check(res, inp, LIM2)
+        if res.status in (PlanStatus.CORRIDOR, PlanStatus.BRAKE):
+            fallbacks.append(f"{p0.round(2).tolist()} v={v0.round(2).tolist()}: {res.note}")
+    share = len(fallbacks) / SHARE_STATES
+    assert share <= FALLBACK_CEILING, "\n".join(fallbacks)
