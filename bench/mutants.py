@@ -101,7 +101,7 @@ def _run_tests(copy: Path, tests: tuple[str, ...]) -> tuple[int, str, float]:
     t0 = time.perf_counter()
     proc = subprocess.run(
         [sys.executable, "-m", "pytest", "-x", "-q", "-p", "no:cacheprovider",
-         *tests],
+         "--hypothesis-profile", "mutation", *tests],
         cwd=copy, env=env, capture_output=True, text=True)
     return proc.returncode, proc.stdout, time.perf_counter() - t0
 

@@ -3,6 +3,9 @@
 - ``ci`` (the default): random examples, hypothesis's usual 100 per test, no deadline.
 - ``nightly``: ten times the examples (``pytest --hypothesis-profile nightly``).
 - ``dev``: a tenth, for a quick look while editing.
+- ``mutation``: a fifth, derandomised, so that every mutant meets the same examples,
+  and no shrinking (a failure is all a mutation run needs to know): ``mutmut run``
+  (``pyproject.toml``) and ``bench/mutants.py``.
 
 Expensive planner properties ask for their own count with :func:`examples`, which
 scales it with the profile in force.
@@ -10,7 +13,7 @@ scales it with the profile in force.
 
 from __future__ import annotations
 
-from hypothesis import HealthCheck, settings
+from hypothesis import HealthCheck, Phase, settings
 
 BASE_EXAMPLES = 100
 
@@ -20,6 +23,9 @@ settings.register_profile("nightly", parent=settings.get_profile("ci"),
                           max_examples=10 * BASE_EXAMPLES)
 settings.register_profile("dev", parent=settings.get_profile("ci"),
                           max_examples=BASE_EXAMPLES // 10)
+settings.register_profile("mutation", parent=settings.get_profile("ci"),
+                          max_examples=BASE_EXAMPLES // 5, derandomize=True, database=None,
+                          phases=(Phase.explicit, Phase.reuse, Phase.generate))
 
 
 def examples(n: int) -> int:

@@ -20,7 +20,7 @@ import math
 from functools import lru_cache
 
 import numpy as np
-from hypothesis import given, settings
+from hypothesis import Phase, given, settings
 from hypothesis import strategies as st
 
 from planner.geometry import any_contains, box, polytope
@@ -160,8 +160,8 @@ obstacle avoidance needs a fallback for most of them."""
 SHARE_STATES = 30
 
 
-@settings(max_examples=examples(2))
-@given(seed=st.integers(0, 2**32 - 1))
+@settings(max_examples=examples(2), phases=(Phase.explicit, Phase.reuse, Phase.generate))
+@given(seed=st.integers(0, 2**32 - 1))  # a seed has nothing to shrink
 def test_fallbacks_stay_the_exception(seed: int) -> None:
     """The MILP answers for all but a few states: the fallback is not doing its job."""
     obs, goals, d12 = world2d()

@@ -19,7 +19,6 @@ import pytest
 from hypothesis import given
 from hypothesis import strategies as st
 
-from planner.geometry import box
 from planner.horizon import (
     CostMapData,
     GoalSpec,
