@@ -16,8 +16,9 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import example, given
 from hypothesis import strategies as st
+from hypothesis.extra.numpy import arrays
 
 from planner.horizon import (
     CostMapData,
@@ -30,7 +31,7 @@ from planner.horizon import (
     VehicleLimits,
     plan_step,
 )
-from planner.horizon.brake import brake_plan
+from planner.horizon.brake import brake_plan, safe_rollout
 from planner.pointmass import track_velocity
 from tests.resort_checks import brake_law_error, obstacle_hit, peer_hit, resort_error
 from tests.test_horizon_helpers import fly, paper2d, path_distance, wall_world
@@ -148,6 +149,8 @@ ANGLES = st.floats(-math.pi, math.pi)
 
 
 @given(speed=SPEEDS, heading=ANGLES, climb=st.floats(-1.0, 1.0), dim=st.sampled_from([2, 3]))
+@example(speed=0.0, heading=0.0, climb=0.0, dim=2)
+@example(speed=0.0, heading=0.0, climb=0.0, dim=3)
 def test_the_brake_slows_at_a_max_along_minus_v_until_stopped(speed: float, heading: float,
                                                               climb: float, dim: int) -> None:
     lim = LIM if dim == 2 else LIM3
@@ -197,3 +200,66 @@ def test_a_braking_vehicle_flown_step_by_step_slows_at_a_max(
             assert resort_error(res, inp) == ""
         p, v = p_next, v_next
     assert brakes >= 1
+
+
+# ----------------------------------------------------------------------------- the final guard
+
+
+def _limits_error(vel: np.ndarray, lim: VehicleLimits) -> str:
+    speeds = np.linalg.norm(vel, axis=1)
+    if np.any(speeds > lim.v_max):
+        return f"speed {speeds.max():.9f} > v_max"
+    if vel.shape[1] == 3 and (np.any(vel[:, 2] > lim.climb) or np.any(vel[:, 2] < -lim.descent)):
+        return "climb or descent beyond its limit"
+    return ""
+
+
+@given(acc=arrays(np.float64, (8, 3), elements=st.floats(-12.0, 12.0)),
+       v0=arrays(np.float64, 3, elements=st.floats(-9.0, 9.0)), dim=st.sampled_from([2, 3]),
+       dt=st.sampled_from([0.2, 1.0]))
+def test_a_safe_rollout_keeps_every_limit_whatever_the_accelerations(
+        acc: np.ndarray, v0: np.ndarray, dim: int, dt: float) -> None:
+    """What the corridor's QP returns is rolled out through this guard: within a_max;
+    from a state beyond the speed, climb or descent limits it brakes (at a_max along -v)
+    until within them, and within them it stays, whatever came in; each a_k along the
+    one asked for (or against v while braking); eq. 9."""
+    lim = LIM if dim == 2 else LIM3
+    a_in, v_start = acc[:, :dim], v0[:dim]
+    pos, vel, a = safe_rollout(np.zeros(dim), v_start, a_in, lim, dt)
+    assert np.all(np.linalg.norm(a, axis=1) <= lim.a_max)
+    ok = [_limits_error(vel[k:k + 1], lim) == "" for k in range(vel.shape[0])]
+    first = ok.index(True) if True in ok else vel.shape[0]
+    assert all(ok[first:]), "back beyond a limit"
+    speeds = np.linalg.norm(vel, axis=1)
+    braking = min(first, a.shape[0])
+    np.testing.assert_allclose(speeds[1:braking + 1],
+                               np.maximum(speeds[:braking] - lim.a_max * dt, 0.0), atol=1e-6)
+    np.testing.assert_allclose(vel[1:], vel[:-1] + dt * a, atol=1e-9)
+    np.testing.assert_allclose(pos[1:], pos[:-1] + dt * vel[:-1] + 0.5 * dt * dt * a, atol=1e-9)
+    for k in range(a.shape[0]):
+        if np.linalg.norm(a[k]) < 1e-12:
+            continue
+        within = _limits_error(vel[k:k + 1], lim) == ""
+        ref = a_in[k] if within else -vel[k]
+        cos = float(a[k] @ ref) / (np.linalg.norm(a[k]) * np.linalg.norm(ref))
+        assert cos == pytest.approx(1.0, abs=1e-9), f"step {k} turned the acceleration"
+
+
+@given(acc=arrays(np.float64, (8, 3), elements=st.floats(-0.3, 0.3)),
+       v0=arrays(np.float64, 3, elements=st.floats(-0.3, 0.3)), dim=st.sampled_from([2, 3]))
+def test_a_safe_rollout_leaves_safe_accelerations_alone(acc: np.ndarray, v0: np.ndarray,
+                                                        dim: int) -> None:
+    lim = LIM if dim == 2 else LIM3
+    _, _, a = safe_rollout(np.zeros(dim), v0[:dim], acc[:, :dim], lim, 0.2)
+    assert np.array_equal(a, acc[:, :dim])
+
+
+def test_a_safe_rollout_keeps_above_the_floor_as_far_as_a_max_allows() -> None:
+    p0 = np.array([0.0, 0.0, 4.0])
+    down = np.tile([0.0, 0.0, -10.0], (10, 1))
+    pos, vel, _ = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, 1.0, floor_z=2.0)
+    assert np.all(pos[:, 2] >= 2.0 - 1e-9)
+    assert _limits_error(vel, LIM3) == ""
+    # Without the floor the same accelerations take it down at the descent limit.
+    free, _, _ = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, 1.0)
+    assert free[-1, 2] < 2.0 - 5.0

@@ -59,8 +59,9 @@ def safe_rollout(p0: FloatArray, v0: FloatArray, acc: FloatArray, limits: Vehicl
     Each ``a_k`` is (in 3D with ``floor_z``, first raised so the next sample is not
     below the floor, as far as ``a_max`` allows, then) clipped to ``a_max`` and
     shortened (same direction) until ``v_{k+1}`` is within the speed, climb and
-    descent limits; if ``v_k`` itself is beyond them (only possible at ``k = 0``),
-    the vehicle brakes instead.
+    descent limits; if ``v_k`` itself is beyond them (only from an initial state beyond
+    them, and then for as many steps as braking at ``a_max`` takes), the vehicle
+    brakes instead.
     """
     n, d = acc.shape
     pos = np.empty((n + 1, d))
