@@ -31,7 +31,7 @@ from planner.horizon import (
     VehicleLimits,
     plan_step,
 )
-from planner.horizon.brake import brake_plan, safe_rollout
+from planner.horizon.brake import brake_plan, safe_rollout, sanitise_setpoint
 from planner.pointmass import track_velocity
 from tests.resort_checks import brake_law_error, obstacle_hit, peer_hit, resort_error
 from tests.test_horizon_helpers import fly, paper2d, path_distance, wall_world
@@ -263,3 +263,39 @@ def test_a_safe_rollout_keeps_above_the_floor_as_far_as_a_max_allows() -> None:
     # Without the floor the same accelerations take it down at the descent limit.
     free, _, _ = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, 1.0)
     assert free[-1, 2] < 2.0 - 5.0
+
+
+ANY = st.one_of(st.floats(-20.0, 20.0), st.floats(allow_nan=True, allow_infinity=True))
+
+
+@given(v=arrays(np.float64, 3, elements=ANY), a=arrays(np.float64, 3, elements=ANY),
+       dim=st.sampled_from([2, 3]))
+@example(v=np.array([5.0 * (1 + 5e-10), 0.0, 0.0]), a=np.array([2.5 * (1 + 5e-10), 0.0, 0.0]),
+         dim=2)
+@example(v=np.array([0.0, 0.0, 2.0 * (1 + 5e-10)]), a=np.zeros(3), dim=3)
+@example(v=np.array([0.0, 0.0, -1.5 * (1 + 5e-10)]), a=np.zeros(3), dim=3)
+@example(v=np.array([0.0, 1.0, 5.0]), a=np.zeros(3), dim=3)
+def test_the_sanitised_setpoint_is_finite_and_within_every_limit(
+        v: np.ndarray, a: np.ndarray, dim: int) -> None:
+    """The last thing before the autopilot: anything in, finite and within limits out;
+    what is already within them passes untouched."""
+    lim = LIM if dim == 2 else LIM3
+    sp = sanitise_setpoint(v[:dim], a[:dim], lim)
+    assert sp.velocity.dtype == np.float64 and sp.acceleration.dtype == np.float64
+    assert np.all(np.isfinite(sp.velocity)) and np.all(np.isfinite(sp.acceleration))
+    assert _limits_error(sp.velocity[None, :], lim) == ""
+    assert np.linalg.norm(sp.acceleration) <= lim.a_max
+    finite = bool(np.all(np.isfinite(v[:dim])))
+    with np.errstate(over="ignore"):
+        inside = finite and np.linalg.norm(v[:dim]) <= 0.999 * lim.v_max
+        if inside and dim == 3:
+            inside = -0.999 * lim.descent <= v[2] <= 0.999 * lim.climb
+        if inside:
+            assert np.array_equal(sp.velocity, v[:dim])
+        elif finite and dim == 2:
+            # Clipped along itself, to the limit.
+            assert np.linalg.norm(sp.velocity) == pytest.approx(lim.v_max, rel=1e-6)
+            u = v[:dim] / np.max(np.abs(v[:dim]))
+            assert float(sp.velocity @ u) == pytest.approx(lim.v_max * np.linalg.norm(u), rel=1e-6)
+    if not np.all(np.isfinite(v[:dim])):
+        assert np.all(sp.velocity == 0.0)
