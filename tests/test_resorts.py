@@ -131,6 +131,28 @@ def test_a_corridor_plan_keeps_its_distance_to_a_crossing_uav() -> None:
     assert peer_hit(inp, alone.positions) != ""
 
 
+def test_a_corridor_plan_keeps_behind_a_slower_uav_ahead() -> None:
+    """Its box moves between samples: each segment's two ends are held to the other's
+    two positions at those times (b0 at p_k, b1 at p_k+1), not to one of them."""
+    ahead = OtherPlan("b", np.column_stack([9.0 + 2.0 * np.arange(11), np.zeros(11)]))
+    inp = _free_input((0.0, 0.0), (5.0, 0.0), (ahead,), budget=0.0, options=COLD)
+    res = plan_step(inp)
+    assert res.status is PlanStatus.CORRIDOR, res.note
+    assert resort_error(res, inp) == ""
+
+
+@pytest.mark.parametrize("dt", [0.5, 2.0])
+def test_a_corridor_plan_keeps_out_on_any_time_step(dt: float) -> None:
+    """The condensed dynamics (eq. 9) are dt-dependent: the QP's positions must be the
+    rolled-out ones, whatever dt (the rest of the suite flies dt = 1 s)."""
+    inp = _wall_input((3.0, 3.0), (2.0, 0.0), budget=0.0,
+                      options=StepOptions(use_warm_start=False, dt=dt))
+    res = plan_step(inp)
+    assert res.status is PlanStatus.CORRIDOR, res.note
+    assert resort_error(res, inp) == ""
+    assert res.recovery == pytest.approx(0.0, abs=1e-6)  # the QP's own faces held too
+
+
 def test_a_uav_it_cannot_dodge_is_said_so_and_it_brakes() -> None:
     # Head on, 6 m apart, closing at 10 m/s: 4 m of separation is lost in the first step.
     head_on = OtherPlan("b", np.column_stack([6.0 - 5.0 * np.arange(11), np.zeros(11)]))
