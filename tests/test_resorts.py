@@ -131,14 +131,17 @@ def test_a_corridor_plan_keeps_its_distance_to_a_crossing_uav() -> None:
     assert peer_hit(inp, alone.positions) != ""
 
 
-def test_a_corridor_plan_keeps_behind_a_slower_uav_ahead() -> None:
-    """Its box moves between samples: each segment's two ends are held to the other's
-    two positions at those times (b0 at p_k, b1 at p_k+1), not to one of them."""
-    ahead = OtherPlan("b", np.column_stack([9.0 + 2.0 * np.arange(11), np.zeros(11)]))
-    inp = _free_input((0.0, 0.0), (5.0, 0.0), (ahead,), budget=0.0, options=COLD)
-    res = plan_step(inp)
-    assert res.status is PlanStatus.CORRIDOR, res.note
-    assert resort_error(res, inp) == ""
+def test_a_corridor_plan_keeps_behind_a_uav_ahead_on_its_line() -> None:
+    """Moving away or coming towards it, the other's box moves between samples: each
+    segment's two ends are held to the other's positions at those two times (b0 at p_k,
+    b1 at p_k+1), not the other way round."""
+    away = OtherPlan("b", np.column_stack([9.0 + 2.0 * np.arange(11), np.zeros(11)]))
+    towards = OtherPlan("b", np.column_stack([30.0 - 1.0 * np.arange(11), np.zeros(11)]))
+    for other, v0 in ((away, (5.0, 0.0)), (towards, (0.0, 0.0))):
+        inp = _free_input((0.0, 0.0), v0, (other,), budget=0.0, options=COLD)
+        res = plan_step(inp)
+        assert res.status is PlanStatus.CORRIDOR, res.note
+        assert resort_error(res, inp) == ""
 
 
 @pytest.mark.parametrize("dt", [0.5, 2.0])
