@@ -279,15 +279,22 @@ def test_a_safe_rollout_leaves_safe_accelerations_alone(acc: np.ndarray, v0: np.
     assert np.array_equal(a, acc[:, :dim])
 
 
-def test_a_safe_rollout_keeps_above_the_floor_as_far_as_a_max_allows() -> None:
+@pytest.mark.parametrize("dt", [0.5, 1.0])
+def test_a_safe_rollout_keeps_above_the_floor_as_far_as_a_max_allows(dt: float) -> None:
     p0 = np.array([0.0, 0.0, 4.0])
     down = np.tile([0.0, 0.0, -10.0], (10, 1))
-    pos, vel, _ = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, 1.0, floor_z=2.0)
-    assert np.all(pos[:, 2] >= 2.0 - 1e-9)
+    pos, vel, acc = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, dt, floor_z=2.0)
+    # Each next sample is kept on the floor, or the step climbs at a_max (a one-step rule:
+    # with dt = 0.5 s it reaches the floor at 1 m/s and dips 0.125 m below it).
+    assert np.all((pos[1:, 2] >= 2.0 - 1e-9) | (acc[:, 2] >= LIM3.a_max * (1 - 1e-6)))
+    assert pos[:, 2].min() >= 2.0 - (0.125 + 1e-6 if dt == 0.5 else 1e-9)
     assert _limits_error(vel, LIM3) == ""
-    # Without the floor the same accelerations take it down at the descent limit.
-    free, _, _ = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, 1.0)
-    assert free[-1, 2] < 2.0 - 5.0
+    # Without the floor the same accelerations take it down at the descent limit ...
+    free, _, a_free = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, dt)
+    assert free[-1, 2] < 2.0 - 2.0
+    # ... and a floor far below changes nothing.
+    low, _, a_low = safe_rollout(p0, np.array([0.0, 0.0, -1.0]), down, LIM3, dt, floor_z=-1e3)
+    assert np.array_equal(a_low, a_free) and np.array_equal(low, free)
 
 
 ANY = st.one_of(st.floats(-20.0, 20.0), st.floats(allow_nan=True, allow_infinity=True))
