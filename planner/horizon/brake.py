@@ -22,19 +22,19 @@ _SHRINK = 1.0 - 1e-9
 def clip_vector(x: FloatArray, limit: float) -> FloatArray:
     """``x`` scaled down so that ``|x| <= limit``; zero when ``x`` is not finite.
 
-    The norm is taken of ``x / max|x_i|``: a huge finite ``x`` (its squares overflow)
-    is clipped along itself like any other, not turned into zero with a warning.
+    A huge finite ``x`` (its squares overflow) is clipped along itself like any other,
+    through the norm of ``x / max|x_i|``, not turned into zero with a warning.
     """
     if not np.all(np.isfinite(x)):
         return np.zeros_like(x)
-    scale = float(np.max(np.abs(x))) if x.size else 0.0
-    if scale == 0.0:
+    with np.errstate(over="ignore"):
+        n = float(np.linalg.norm(x))
+    if math.isinf(n):
+        unit = x / float(np.max(np.abs(x)))
+        return unit * (limit * _SHRINK / float(np.linalg.norm(unit)))
+    if n <= limit * _SHRINK:
         return x.copy()
-    unit = x / scale
-    n_unit = float(np.linalg.norm(unit))
-    if scale * n_unit <= limit * _SHRINK:
-        return x.copy()
-    return unit * (limit * _SHRINK / n_unit)
+    return x * (limit * _SHRINK / n)
 
 
 def clip_velocity(v: FloatArray, limits: VehicleLimits) -> FloatArray:
