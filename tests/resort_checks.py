@@ -10,7 +10,8 @@ planner's own checks, so that a bug in those is not checked by itself:
 - BRAKE: the note says why; the speed falls by ``a_max dt`` every step, along the
   initial velocity's direction, until the vehicle stops, then it holds; positions
   follow the double integrator (eq. 9); and the vehicle flying the setpoint for one
-  step slows down by ``a_max dt`` (or stops).
+  step slows down by ``a_max dt`` (or stops; by at least half that from a state
+  beyond the climb or descent limit, whose setpoint is clipped off the brake's line).
 """
 
 from __future__ import annotations
@@ -75,8 +76,14 @@ def brake_law_error(res: StepResult, inp: StepInput) -> str:
         return "velocities do not follow eq. 9"
     _, v1 = track_velocity(inp.position, v0, res.setpoint.velocity, lim.a_max, dt, lim.v_max)
     flown = float(np.linalg.norm(v1))
-    if flown > max(s0 - step, 0.0) + TOL * max(1.0, s0):
-        return f"flying the setpoint for {dt:g} s leaves {flown:.4f} m/s, not {s0 - step:.4f}"
+    if np.allclose(res.setpoint.velocity, vel[1], rtol=0.0, atol=TOL):
+        want = max(s0 - step, 0.0)
+    else:
+        # From beyond the limits the setpoint is clipped (the climb or descent rate): the
+        # vehicle turns towards it as it slows, a little less than a_max dt of speed.
+        want = max(s0 - 0.5 * step, 0.0)
+    if flown > want + TOL * max(1.0, s0):
+        return f"flying the setpoint for {dt:g} s leaves {flown:.4f} m/s, not {want:.4f}"
     return ""
 
 
