@@ -20,10 +20,18 @@ _SHRINK = 1.0 - 1e-9
 
 
 def clip_vector(x: FloatArray, limit: float) -> FloatArray:
-    """``x`` scaled down so that ``|x| <= limit``; zero when ``x`` is not finite."""
+    """``x`` scaled down so that ``|x| <= limit``; zero when ``x`` is not finite.
+
+    A huge finite ``x`` (its squares overflow) is clipped along itself like any other,
+    through the norm of ``x / max|x_i|``, not turned into zero with a warning.
+    """
     if not np.all(np.isfinite(x)):
         return np.zeros_like(x)
-    n = float(np.linalg.norm(x))
+    with np.errstate(over="ignore"):
+        n = float(np.linalg.norm(x))
+    if math.isinf(n):
+        unit = x / float(np.max(np.abs(x)))
+        return unit * (limit * _SHRINK / float(np.linalg.norm(unit)))
     if n <= limit * _SHRINK:
         return x.copy()
     return x * (limit * _SHRINK / n)
@@ -59,8 +67,9 @@ def safe_rollout(p0: FloatArray, v0: FloatArray, acc: FloatArray, limits: Vehicl
     Each ``a_k`` is (in 3D with ``floor_z``, first raised so the next sample is not
     below the floor, as far as ``a_max`` allows, then) clipped to ``a_max`` and
     shortened (same direction) until ``v_{k+1}`` is within the speed, climb and
-    descent limits; if ``v_k`` itself is beyond them (only possible at ``k = 0``),
-    the vehicle brakes instead.
+    descent limits; if ``v_k`` itself is beyond them (only from an initial state beyond
+    them, and then for as many steps as braking at ``a_max`` takes), the vehicle
+    brakes instead.
     """
     n, d = acc.shape
     pos = np.empty((n + 1, d))
