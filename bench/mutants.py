@@ -61,15 +61,15 @@ MUTANTS = (
         "the corridor QP is given no obstacle or UAV faces at all",
     ),
     Mutant(
-        "inter-sample-avoidance", "planner/horizon/model.py",
-        "    for end in (0, 1):\n        # Margin:",
-        "    for end in (1,):\n        # Margin:",
+        "inter-sample-avoidance", "planner/horizon/separation.py",
+        "    for end in (0, 1):\n        _add_end_rows(",
+        "    for end in (1,):\n        _add_end_rows(",
         "a segment's face binds only its far end: samples avoid obstacles, segments may not",
     ),
     Mutant(
-        "big-M-sign", "planner/horizon/model.py",
-        "vals = np.column_stack([a_k[tr], -Mv[tr], np.ones(int(tr.sum()))])",
-        "vals = np.column_stack([a_k[tr], Mv[tr], np.ones(int(tr.sum()))])",
+        "big-M-sign", "planner/horizon/separation.py",
+        "vals = np.column_stack([f.a[tr], -Mv[tr], np.ones(int(tr.sum()))])",
+        "vals = np.column_stack([f.a[tr], Mv[tr], np.ones(int(tr.sum()))])",
         "the big-M term of the avoidance rows has the wrong sign (every face relaxed)",
     ),
 )
