@@ -5,7 +5,7 @@ on the wire as bytes; each is decoded by the counting `Decoder` exactly as a zen
 callback does (key checked against the message) and handed to the code that judges it:
 the leader's core (`LeaderCore.on_state` / `on_visit` / `on_obstacle`, a core flying the
 paper mission), the agent's assignment rule (`check_assignment`) or its peer table
-(`PeerTable.add_plan`). One thread, no zenoh: this is what the receiving process spends
+(`AgentCore.on_plan`). One thread, no zenoh: this is what the receiving process spends
 per message. The decoders have the runtimes' prescreen (agent.trust.make_prescreen):
 the stamp, epoch and leader rules on the parsed JSON, before full validation. Target:
 >= 20,000 messages/s for well-formed hostile messages. One case is not refused as a
@@ -30,9 +30,9 @@ from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
+from agent.agent_core import AgentCore, CoreSettings
 from agent.leader import LeaderCore, LeaderSettings
 from agent.leader_routes import solve_request
-from agent.peers import PeerTable
 from agent.trust import RejectionCounter, check_assignment, make_prescreen
 from comms.codec import Decoder, encode
 from comms.fields import INT64_MAX
@@ -89,9 +89,10 @@ def cases(core: LeaderCore, now_ns: int) -> dict[str, tuple[Message, Callable[[A
     """Case name -> (one hostile message, the handler that judges it)."""
     held = {u: r for u, r in core.routes.items() if r}
     victim, other = sorted(held)[:2]
-    table = PeerTable("uav2", 2, rejections=RejectionCounter(lambda _: None))
+    agent = AgentCore(core.scenario, "uav2", CoreSettings(
+        dt_wall_s=1.0, budget_s=0.5, time_scale=1.0, setpoint_rate_hz=20.0,
+        link_timeout_s=1.5))
     waypoints = tuple(core.unvisited)
-    now_s = now_ns / 1e9
 
     def at_leader_state(m: UavState) -> None:
         core.on_state(m, 1.0, now_ns)
@@ -106,7 +107,7 @@ def cases(core: LeaderCore, now_ns: int) -> dict[str, tuple[Message, Callable[[A
         check_assignment(m, leader_id="leader", current_epoch=1, now_ns=now_ns)
 
     def at_peers(m: PlannedHorizon) -> None:
-        table.add_plan(m, now_s)
+        agent.on_plan(m, 1.0, now_ns)
 
     def assignment(leader: str, epoch: int) -> Assignment:
         return Assignment(mission_epoch=epoch, leader_id=leader, uav_id="uav1",
