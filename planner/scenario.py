@@ -37,13 +37,15 @@ from planner.fields import (
     non_negative,
     positive,
 )
-from planner.geo import GeoError, GeoPoint
+from planner.geo import GeoError, GeoPoint, check_geodetic, geodetic_to_enu
 from planner.geometry import GeometryError, Polytope, box, polytope
+from planner.polygons import convex_polygon
 from planner.horizon.types import StepOptions, StepSettingError
 from planner.scenario_text import read_document
 from planner.settings import SettingError, check, setting, spec_of
 
 __all__ = [
+    "DEFAULT_CRUISE_ALTITUDE_M",
     "STEP_KEYS",
     "AssignmentSettings",
     "PlanningError",
@@ -56,6 +58,10 @@ __all__ = [
     "load_scenario",
     "scenario_from_dict",
 ]
+
+
+DEFAULT_CRUISE_ALTITUDE_M = 10.0
+"""2D scenarios: the default ``cruise_altitude_m`` [m above each UAV's start]."""
 
 
 @dataclass(frozen=True)
@@ -191,8 +197,18 @@ class Scenario:
     """The geodetic point at the ENU frame's (0, 0, 0) (WGS-84, altitude above mean sea
     level); None: the scenario is in metres only."""
     keep_in: Polytope | None = None
-    """The area every UAV must stay inside (a convex polytope ``A p <= b``, horizontal in 3D:
-    its rows have no z component); None: no keep-in."""
+    """The area every UAV must stay inside: a convex polygon ``A (x, y) <= b`` (2D
+    polytope, also in 3D, where it is the vertical prism over it); None: no keep-in."""
+    cruise_altitude_m: float = DEFAULT_CRUISE_ALTITUDE_M
+    """2D: the altitude a UAV flies at, metres above its start (its take-off spot); the
+    simulator's take-off and the agent's take-off both climb to it. 3D: unused (each
+    start gives its altitude)."""
+
+    def planning_keep_in(self) -> Polytope | None:
+        """The keep-in shrunk by the safety margin (every sample must lie inside it)."""
+        if self.keep_in is None or self.safety_margin == 0.0:
+            return self.keep_in
+        return _shrunk(self.keep_in, self.safety_margin)
 
     @property
     def floor_z(self) -> float | None:
@@ -264,11 +280,22 @@ def scenario_from_dict(
     _check_planning_limits(planning)
     assignment = _assignment(top.sub("assignment"))
     weights = _weights(top.sub("weights"))
-    vehicles = _vehicles(top.raw("vehicles"), dim)
-    waypoints = _waypoints(top.raw("waypoints"), dim)
-    obstacles = _obstacles(top.raw("obstacles", []), dim)
-    terrain_raw = top.raw("terrain", None)
     origin = _origin(top.sub("origin")) if top.has("origin") else None
+    point = _PointReader(dim, origin)
+    vehicles = _vehicles(top.raw("vehicles"), point)
+    waypoints = _waypoints(top.raw("waypoints"), point)
+    obstacles = _obstacles(top.raw("obstacles", []), point)
+    keep_in = _keep_in(Fields(top.raw("keep_in"), "keep_in"), dim, origin) \
+        if top.has("keep_in") else None
+    cruise = DEFAULT_CRUISE_ALTITUDE_M
+    if top.has("cruise_altitude_m"):
+        if dim != 2:
+            raise ScenarioError("cruise_altitude_m", "only allowed when dimensions is 2 (in 3D "
+                                                     "every start gives its altitude)")
+        cruise = top.get("cruise_altitude_m", as_float)
+        limits.check_at_least(cruise, MIN_CRUISE_ALTITUDE_M, "cruise_altitude_m")
+        limits.check_at_most(cruise, MAX_CRUISE_ALTITUDE_M, "cruise_altitude_m")
+    terrain_raw = top.raw("terrain", None)
     top.done()
 
     if any(not o.known for o in obstacles) and not math.isfinite(sensor_range):
@@ -284,9 +311,11 @@ def scenario_from_dict(
         name=scenario_name, dim=dim, vehicles=vehicles, waypoints=waypoints,
         obstacles=obstacles, safety_margin=margin, min_separation=separation,
         sensor_range=sensor_range, planning=planning, assignment=assignment,
-        weights=weights, terrain=terrain, source=source, origin=origin,
+        weights=weights, terrain=terrain, source=source, origin=origin, keep_in=keep_in,
+        cruise_altitude_m=cruise,
     )
     _check_free_points(scenario)
+    _check_inside_keep_in(scenario)
     return scenario
 
 
@@ -302,6 +331,96 @@ def _origin(f: Fields) -> GeoPoint:
         key = {"latitude": "latitude_deg", "longitude": "longitude_deg"}.get(exc.field,
                                                                              "altitude_m")
         raise ScenarioError(f.at(key), exc.reason) from None
+
+
+MIN_CRUISE_ALTITUDE_M = 1.0
+MAX_CRUISE_ALTITUDE_M = 500.0
+"""Range of ``cruise_altitude_m`` [m above the start]."""
+
+
+class _PointReader:
+    """A position field: ``dim`` numbers [m, ENU], or ``{geo: [lat, lon, alt_m]}`` (WGS-84,
+    altitude above mean sea level; needs the scenario's ``origin``), converted here, once,
+    to the ENU frame at the origin. In 2D the geo altitude only enters the conversion."""
+
+    def __init__(self, dim: int, origin: GeoPoint | None) -> None:
+        self.dim = dim
+        self.origin = origin
+
+    def __call__(self, value: object, path: str) -> tuple[float, ...]:
+        if not isinstance(value, Mapping):
+            return as_vector(value, path, self.dim)
+        f = Fields(value, path)
+        lat, lon, alt = f.get("geo", lambda v, p: as_vector(v, p, 3))
+        f.done()
+        enu = geo_to_enu((lat, lon, alt), self.origin, f.at("geo"))
+        return enu[:self.dim]
+
+
+def geo_to_enu(lat_lon_alt: tuple[float, float, float], origin: GeoPoint | None,
+               path: str) -> tuple[float, float, float]:
+    """A ``geo:`` triple in the ENU frame at ``origin`` (errors name ``path``)."""
+    if origin is None:
+        raise ScenarioError(path, "needs the scenario's origin (origin: {latitude_deg, "
+                                  "longitude_deg, altitude_m})")
+    try:
+        check_geodetic(*lat_lon_alt)
+        return geodetic_to_enu(GeoPoint(*lat_lon_alt), origin)
+    except GeoError as exc:
+        raise ScenarioError(path, str(exc)) from None
+
+
+def _keep_in(f: Fields, dim: int, origin: GeoPoint | None) -> Polytope:
+    """``keep_in``: a convex polygon as ``vertices`` [[x, y], ...] [m], ``geo`` [[lat, lon],
+    ...] (at the origin's altitude), or ``A``/``b`` (rows of 2 numbers: horizontal)."""
+    given = [k for k in ("vertices", "geo", "A") if f.has(k)]
+    if len(given) != 1:
+        raise ScenarioError(f.path, "give exactly one of vertices, geo or A/b")
+    kind = given[0]
+    try:
+        if kind == "A":
+            rows = _non_empty_list(f.raw("A"), f.at("A"))
+            limits.check_count(rows, limits.MAX_POLYTOPE_ROWS, f.at("A"))
+            A = [as_vector(r, join(f.at("A"), k), 2) for k, r in enumerate(rows)]
+            b = as_vector(f.raw("b"), f.at("b"), len(A))
+            f.done()
+            return polytope(A, b, id="keep_in")
+        items = _non_empty_list(f.raw(kind), f.at(kind))
+        limits.check_count(items, limits.MAX_POLYTOPE_ROWS, f.at(kind))
+        pts = [as_vector(v, join(f.at(kind), k), 2) for k, v in enumerate(items)]
+        if kind == "geo":
+            pts = [geo_to_enu((lat, lon, origin.altitude_m if origin else 0.0), origin,
+                              join(f.at("geo"), k))[:2] for k, (lat, lon) in enumerate(pts)]
+        f.done()
+        return convex_polygon(pts, id="keep_in")
+    except GeometryError as exc:
+        raise ScenarioError(f.at(kind), f"{exc}; a keep-in must be one convex polygon"
+                            if "convex" in str(exc) else str(exc)) from None
+
+
+def _shrunk(area: Polytope, r: float) -> Polytope:
+    """``area`` moved in by ``r`` on every face (raises GeometryError when nothing is left)."""
+    return polytope(area.A, area.b - r, id=area.id)
+
+
+def _check_inside_keep_in(s: Scenario) -> None:
+    """Starts and waypoints must lie inside the keep-in shrunk by the safety margin."""
+    if s.keep_in is None:
+        return
+    try:
+        inner = s.planning_keep_in()
+    except GeometryError:
+        raise ScenarioError("keep_in", f"nothing is left of it inside the safety margin "
+                                       f"({s.safety_margin:g} m)") from None
+    assert inner is not None
+    points: list[tuple[str, tuple[float, ...]]] = [
+        (f"vehicles[{i}].start", v.start) for i, v in enumerate(s.vehicles)
+    ] + [(f"waypoints[{i}].position", w.position) for i, w in enumerate(s.waypoints)]
+    for path, p in points:
+        if inner.signed_distance_bound(p[:2]) > 1e-9:
+            where = "outside keep_in" if s.keep_in.signed_distance_bound(p[:2]) > 1e-9 \
+                else f"within the safety margin ({s.safety_margin:g} m) of keep_in's edge"
+            raise ScenarioError(path, f"{_fmt(p)} is {where}")
 
 
 def _planning(f: Fields, dim: int) -> PlanningSettings:
@@ -378,7 +497,8 @@ def _non_empty_list(value: object, path: str) -> list[Any]:
     return items
 
 
-def _vehicles(value: object, dim: int) -> tuple[Vehicle, ...]:
+def _vehicles(value: object, point: _PointReader) -> tuple[Vehicle, ...]:
+    dim = point.dim
     seen: dict[str, str] = {}
     out = []
     items = _non_empty_list(value, "vehicles")
@@ -386,7 +506,7 @@ def _vehicles(value: object, dim: int) -> tuple[Vehicle, ...]:
     for i, item in enumerate(items):
         f = Fields(item, join("vehicles", i))
         ident = _check_id(f.raw("id"), f.at("id"), seen)
-        start = f.get("start", lambda v, p: as_vector(v, p, dim))
+        start = f.get("start", point)
         v_max = positive(f.get("v_max", as_float), f.at("v_max"))
         a_max = positive(f.get("a_max", as_float), f.at("a_max"))
         if dim == 3:
@@ -401,7 +521,7 @@ def _vehicles(value: object, dim: int) -> tuple[Vehicle, ...]:
     return tuple(out)
 
 
-def _waypoints(value: object, dim: int) -> tuple[Waypoint, ...]:
+def _waypoints(value: object, point: _PointReader) -> tuple[Waypoint, ...]:
     seen: dict[str, str] = {}
     out = []
     items = _non_empty_list(value, "waypoints")
@@ -409,13 +529,14 @@ def _waypoints(value: object, dim: int) -> tuple[Waypoint, ...]:
     for i, item in enumerate(items):
         f = Fields(item, join("waypoints", i))
         ident = _check_id(f.raw("id"), f.at("id"), seen)
-        pos = f.get("position", lambda v, p: as_vector(v, p, dim))
+        pos = f.get("position", point)
         f.done()
         out.append(Waypoint(ident, pos))
     return tuple(out)
 
 
-def _obstacles(value: object, dim: int) -> tuple[Polytope, ...]:
+def _obstacles(value: object, point: _PointReader) -> tuple[Polytope, ...]:
+    dim = point.dim
     seen: dict[str, str] = {}
     out = []
     items = as_list(value, "obstacles")
@@ -432,8 +553,8 @@ def _obstacles(value: object, dim: int) -> tuple[Polytope, ...]:
             raise ScenarioError(f.path, "missing required field: min/max for a box or A/b for a "
                                         "polytope")
         if is_box:
-            lo = f.get("min", lambda v, p: as_vector(v, p, dim))
-            hi = f.get("max", lambda v, p: as_vector(v, p, dim))
+            lo = f.get("min", point)
+            hi = f.get("max", point)
             for k in range(dim):
                 if not lo[k] < hi[k]:
                     raise ScenarioError(f.at("min"), f"must be < max in every coordinate, got "
