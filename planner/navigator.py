@@ -34,6 +34,7 @@ from planner.horizon import (
     VehicleLimits,
     WarmStart,
 )
+from planner.horizon.keep_in import KeepIn
 from planner.scenario import Scenario
 from planner.visibility import build_visibility_graph
 
@@ -65,8 +66,11 @@ class WorldMap:
         floor_z: float | None = None,
         steiner_per_edge: int = 0,
         node_spacing: float | None = None,
+        graph_walls: Sequence[Polytope] = (),
     ) -> None:
         self._ids = tuple(waypoints)
+        self._walls = tuple(graph_walls)
+        """Obstacles of the visibility graph only (the keep-in's outside)."""
         self._positions = np.array([np.asarray(waypoints[w], dtype=np.float64)
                                     for w in self._ids])
         self._obstacles: tuple[Polytope, ...] = tuple(obstacles)
@@ -82,7 +86,8 @@ class WorldMap:
         return cls({w.id: w.position for w in scenario.waypoints},
                    scenario.planning_obstacles(known_only=True),
                    floor_z=scenario.floor_z, steiner_per_edge=steiner_per_edge,
-                   node_spacing=scenario.graph_node_spacing)
+                   node_spacing=scenario.graph_node_spacing,
+                   graph_walls=scenario.keep_in_walls())
 
     def _invalidate(self) -> None:
         self._set: ObstacleSet | None = None
@@ -118,7 +123,7 @@ class WorldMap:
     def _derived(self) -> tuple[dict[str, CostMapData], FloatArray]:
         """Cost maps and waypoint distances for the current obstacles, built once per version."""
         if self._maps is None or self._dist is None:
-            graph = build_visibility_graph(self._positions, self._obstacles,
+            graph = build_visibility_graph(self._positions, self._obstacles + self._walls,
                                            floor_z=self._floor_z,
                                            steiner_per_edge=self._steiner,
                                            node_spacing=self._node_spacing)
@@ -182,6 +187,8 @@ class NavigatorSettings:
     options: StepOptions
     d_sep: float = 0.0
     floor_z: float | None = None
+    keep_in: KeepIn | None = None
+    """The scenario's keep-in, shrunk by the safety margin."""
 
     @classmethod
     def of_scenario(cls, scenario: Scenario, uav_id: str, **option_overrides: object
@@ -191,7 +198,8 @@ class NavigatorSettings:
         v = scenario.vehicles[scenario.vehicle_index(uav_id)]
         return cls(VehicleLimits.of_vehicle(v, scenario.dim),
                    StepOptions.from_scenario(scenario, **option_overrides),
-                   scenario.min_separation, scenario.floor_z)
+                   scenario.min_separation, scenario.floor_z,
+                   None if (area := scenario.planning_keep_in()) is None else KeepIn.of(area))
 
 
 class Navigator:
@@ -241,6 +249,7 @@ class Navigator:
             limits=s.limits, goals=tuple(goals), obstacles=self.world.obstacle_set,
             route_distance=route_distance, final=len(self._route) == 1, floor_z=s.floor_z,
             others=tuple(others), d_sep=s.d_sep, warm=warm, options=s.options,
+            keep_in=s.keep_in,
         )
 
     def accept(self, inp: StepInput, result: StepResult) -> None:

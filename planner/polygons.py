@@ -51,14 +51,12 @@ def as_polygon(vertices: ArrayLike) -> FloatArray:
     if np.any(step <= 1e-9):
         i = int(np.argmax(step <= 1e-9))
         raise GeometryError(f"vertex {(i + 1) % n} repeats vertex {i}")
+    if _self_intersects(v):
+        raise GeometryError("the polygon crosses itself")
     area = signed_area(v)
     if abs(area) <= _AREA_EPS:
         raise GeometryError("the polygon has no area")
-    if area < 0:
-        v = v[::-1].copy()
-    if _self_intersects(v):
-        raise GeometryError("the polygon crosses itself")
-    return v
+    return v[::-1].copy() if area < 0 else v
 
 
 def _segments_cross(p1: FloatArray, p2: FloatArray, q1: FloatArray, q2: FloatArray) -> bool:
@@ -185,11 +183,35 @@ def circumscribed_polygon(center: Sequence[float], radius: float, sides: int = 1
     return np.column_stack([center[0] + r * np.cos(t), center[1] + r * np.sin(t)])
 
 
+def outside_walls(area: Polytope, reach: float, *, z_range: tuple[float, float] | None = None,
+                  id_prefix: str = "keep_in-wall") -> tuple[Polytope, ...]:
+    """Convex slabs covering the outside of the convex polygon ``area`` out to ``reach`` [m]
+    (one per edge, ``reach`` deep, extended by ``reach`` along the edge both ways so that
+    neighbours overlap past the corners); with ``z_range`` prisms over it (3D)."""
+    v = as_polygon(area.vertices)
+    walls = []
+    for i in range(v.shape[0]):
+        p, q = v[i], v[(i + 1) % v.shape[0]]
+        t = (q - p) / np.linalg.norm(q - p)
+        nrm = np.array([t[1], -t[0]])  # outward for a counter-clockwise polygon
+        ring = [p - reach * t, q + reach * t, q + reach * t + reach * nrm,
+                p - reach * t + reach * nrm]
+        slab = _polytope_of(as_polygon(ring), f"{id_prefix}-{i}")
+        if z_range is not None:
+            A = np.vstack([np.column_stack([slab.A, np.zeros(slab.n_faces)]),
+                           [[0.0, 0.0, 1.0], [0.0, 0.0, -1.0]]])
+            b = np.concatenate([slab.b, [z_range[1], -z_range[0]]])
+            slab = polytope(A, b, id=slab.id)
+        walls.append(slab)
+    return tuple(walls)
+
+
 __all__ = [
     "as_polygon",
     "circumscribed_polygon",
     "convex_parts",
     "convex_polygon",
+    "outside_walls",
     "reflex_vertex",
     "signed_area",
 ]

@@ -39,8 +39,8 @@ from planner.fields import (
 )
 from planner.geo import GeoError, GeoPoint, check_geodetic, geodetic_to_enu
 from planner.geometry import GeometryError, Polytope, box, polytope
-from planner.polygons import convex_polygon
 from planner.horizon.types import StepOptions, StepSettingError
+from planner.polygons import convex_polygon, outside_walls
 from planner.scenario_text import read_document
 from planner.settings import SettingError, check, setting, spec_of
 
@@ -203,6 +203,21 @@ class Scenario:
     """2D: the altitude a UAV flies at, metres above its start (its take-off spot); the
     simulator's take-off and the agent's take-off both climb to it. 3D: unused (each
     start gives its altitude)."""
+
+    def keep_in_walls(self) -> tuple[Polytope, ...]:
+        """The outside of the shrunk keep-in as obstacles, for the visibility graphs only
+        (assignment distances and cost maps route inside it; the step enforces it as
+        linear rows). In 3D prisms from 100 m below the lowest point to 500 m above the
+        highest."""
+        inner = self.planning_keep_in()
+        if inner is None:
+            return ()
+        pts = np.array([v.start for v in self.vehicles] + [w.position for w in self.waypoints])
+        span = np.vstack([inner.vertices, pts[:, :2]])
+        reach = 4.0 * float(np.linalg.norm(span.max(axis=0) - span.min(axis=0))) + 100.0
+        z_range = None if self.dim == 2 else (float(pts[:, 2].min()) - 100.0,
+                                              float(pts[:, 2].max()) + 500.0)
+        return outside_walls(inner, reach, z_range=z_range)
 
     def planning_keep_in(self) -> Polytope | None:
         """The keep-in shrunk by the safety margin (every sample must lie inside it)."""

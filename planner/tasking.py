@@ -54,8 +54,9 @@ class MissionAssignment:
 
 
 def assignment_obstacles(scenario: Scenario) -> tuple[Polytope, ...]:
-    """What the assignment routes around: the known obstacles, enlarged, and the terrain."""
-    return scenario.planning_obstacles(known_only=True)
+    """What the assignment routes around: the known obstacles, enlarged, the terrain, and
+    the outside of the keep-in."""
+    return scenario.planning_obstacles(known_only=True) + scenario.keep_in_walls()
 
 
 def assign_mission(

@@ -164,7 +164,7 @@ class _Flier:
         self.limits = inp.limits
         settings = NavigatorSettings(inp.limits,
                                      replace(inp.options, budget_s=UNLIMITED_BUDGET_S),
-                                     inp.d_sep, inp.floor_z)
+                                     inp.d_sep, inp.floor_z, inp.keep_in)
         self.world = RecordedWorld(spec, inp.obstacles, maps, 0)
         self.nav = Navigator(settings, self.world, _initial_route(uav, spec))
         self.applied_routes = sum(1 for t, _ in uav.routes if t <= self.t0 + TIME_EPS_S)

@@ -28,6 +28,7 @@ import scipy.sparse as sp
 from numpy.typing import NDArray
 
 from planner.horizon.brake import safe_rollout
+from planner.horizon.keep_in import corridor_rows
 from planner.horizon.limits import polygon_rows
 from planner.horizon.types import StepInput
 
@@ -183,6 +184,11 @@ def corridor_plan(inp: StepInput, ref_pos: FloatArray, faces: CorridorFaces,
         blocks.append(rows)
         lo.append(floor - base_p[2::3])
         hi.append(np.full(n, np.inf))
+    if inp.keep_in is not None:  # every sample inside the keep-in
+        rows, top = corridor_rows(inp.keep_in, p0, base_p, mp, n, d, nx)
+        blocks.append(rows)
+        lo.append(np.full(top.size, -np.inf))
+        hi.append(top)
     if n_s + n_f:
         rows = np.zeros((n_s + n_f, nx))
         rows[:, nv:] = np.eye(n_s + n_f)

@@ -31,6 +31,7 @@ from numpy.typing import NDArray
 
 from planner.geometry import EPS
 from planner.highs import run_highs
+from planner.horizon.keep_in import KeepIn, add_keep_in_rows
 from planner.horizon.model import KIND_TRAJ, add_motion, obstacle_batch, separation
 from planner.horizon.reach import big_m_to, reach_boxes, steps_near
 from planner.horizon.sparse import INF, SparseBuilder, full
@@ -64,6 +65,8 @@ class FixedRoute:
     floor_z: float | None = None
     options: StepOptions = field(default_factory=StepOptions)
     """dt, sides, ε, ρ, α, z_ref, gap and seed are used; ``horizon`` is not."""
+    keep_in: KeepIn | None = None
+    """Every sample inside it (hard: the start must be inside)."""
 
     def __post_init__(self) -> None:
         for name, nd in (("position", 1), ("velocity", 1), ("waypoints", 2)):
@@ -83,14 +86,16 @@ class FixedRoute:
         return {"position": encode_array(self.position), "velocity": encode_array(self.velocity),
                 "waypoints": encode_array(self.waypoints), "limits": self.limits.to_dict(),
                 "obstacles": self.obstacles.to_dict(), "floor_z": enc_float(self.floor_z),
-                "options": self.options.to_dict()}
+                "options": self.options.to_dict(),
+                "keep_in": None if self.keep_in is None else self.keep_in.to_dict()}
 
     @classmethod
     def from_dict(cls, d: dict[str, Any]) -> FixedRoute:
         return cls(decode_array(d["position"]), decode_array(d["velocity"]),
                    decode_array(d["waypoints"]), VehicleLimits.from_dict(d["limits"]),
                    ObstacleSet.from_dict(d["obstacles"]), dec_opt_float(d["floor_z"]),
-                   StepOptions.from_dict(d["options"]))
+                   StepOptions.from_dict(d["options"]),
+                   None if d.get("keep_in") is None else KeepIn.from_dict(d["keep_in"]))
 
 
 class FixedStatus(StrEnum):
@@ -197,6 +202,10 @@ def plan_fixed_horizon(route: FixedRoute, horizon: int, *, time_limit_s: float =
         B.offset -= o.altitude_weight * n * o.altitude_reference
     if floor is not None and p0[2] < floor - EPS:
         return failed(FixedStatus.INFEASIBLE)
+    if route.keep_in is not None:
+        if route.keep_in.violation(p0) > EPS:
+            return failed(FixedStatus.INFEASIBLE)
+        add_keep_in_rows(B, P, p0, reach.p_lo, reach.p_hi, route.keep_in, 0.0)
 
     # Reach binaries g[j, k], k = 1..N (columns -1 where w_j is out of reach at step k).
     ks = np.arange(1, n + 1)

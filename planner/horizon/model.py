@@ -55,6 +55,7 @@ from numpy.typing import NDArray
 
 from planner.geometry import EPS
 from planner.horizon.floors import terrain_floors
+from planner.horizon.keep_in import add_keep_in_rows
 from planner.horizon.limits import directions, inscribed_factor, polygon_rows
 from planner.horizon.prune import (
     boxes_overlap,
@@ -230,6 +231,9 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
         sf = B.add_cols(n, 0.0, INF, cost=o.recovery_weight)
         sigma_cols.append(sf)
         B.add_rows(np.column_stack([P[1:, 2], sf]), np.array([1.0, 1.0]), floor, INF)
+    if inp.keep_in is not None:  # every sample inside the keep-in (planner.horizon.keep_in)
+        sigma_cols.append(add_keep_in_rows(B, P, p0, reach.p_lo, reach.p_hi, inp.keep_in,
+                                           o.recovery_weight, prune))
 
     # ---- goal reach binaries g_k, eqs. 19-20
     g = -np.ones(n + 1, dtype=np.int64)

@@ -22,6 +22,7 @@ import numpy as np
 from numpy.typing import ArrayLike, NDArray
 
 from planner.geometry import Polytope
+from planner.horizon.keep_in import KeepIn, KeepInError
 from planner.settings import SettingError, Spec, check, from_mapping, setting
 
 FloatArray = NDArray[np.float64]
@@ -564,9 +565,19 @@ class WarmStart:
         )
 
 
+def _keep_in_of(d: Mapping[str, Any] | None) -> KeepIn | None:
+    if d is None:
+        return None
+    try:
+        return KeepIn.from_dict(d)
+    except (KeyError, TypeError, ValueError) as exc:
+        raise StepInputError(str(exc) if isinstance(exc, KeepInError)
+                             else f"keep_in: malformed ({exc})") from None
+
+
 _INPUT_KEYS = frozenset((
     "position", "velocity", "limits", "goals", "obstacles", "route_distance", "final",
-    "floor_z", "others", "d_sep", "warm", "options"))
+    "floor_z", "others", "d_sep", "warm", "options", "keep_in"))
 """The keys of :meth:`StepInput.to_dict` (what :meth:`StepInput.from_dict` accepts)."""
 
 
@@ -595,6 +606,8 @@ class StepInput:
     warm: WarmStart | None = None
     options: StepOptions = field(default_factory=StepOptions)
     """Settings of the step, its budget (``options.budget_s``) included."""
+    keep_in: KeepIn | None = None
+    """Where every sample must stay (shrunk by the safety margin already); None: anywhere."""
 
     def __post_init__(self) -> None:
         p = _farr(self.position, "position", 1)
@@ -663,6 +676,7 @@ class StepInput:
             "d_sep": enc_float(self.d_sep),
             "warm": None if self.warm is None else self.warm.to_dict(),
             "options": self.options.to_dict(),
+            "keep_in": None if self.keep_in is None else self.keep_in.to_dict(),
         }
 
     @classmethod
@@ -700,6 +714,7 @@ class StepInput:
             d_sep=dec_float(d["d_sep"]),
             warm=None if d["warm"] is None else WarmStart.from_dict(d["warm"]),
             options=StepOptions.from_dict(d["options"]),
+            keep_in=_keep_in_of(d.get("keep_in")),
         )
 
 
