@@ -25,6 +25,8 @@ COMMANDS: dict[str, str] = {
     "replay": "agent.cli.cmd_replay",
     "plot": "agent.cli.cmd_plot",
     "swarm": "agent.cli.cmd_swarm",
+    "import": "agent.cli.cmd_import",
+    "export": "agent.cli.cmd_export",
 }
 
 EXIT_BAD_INPUT = 2
