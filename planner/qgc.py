@@ -138,12 +138,14 @@ def _command_name(cmd: int) -> str:
 
 def scenario_from_plan(plan: Mapping[str, Any], fleet: Mapping[str, Any], *,
                        ceiling_m: float = DEFAULT_FENCE_CEILING_M,
-                       name: str = "plan") -> dict[str, Any]:
+                       name: str = "plan", scenario_name: str | None = None
+                       ) -> dict[str, Any]:
     """A scenario mapping: the fleet's fields plus what the plan gives (module doc).
 
     ``plan``: from :func:`parse_plan`; ``fleet``: a partial scenario (no ``origin``,
     ``waypoints`` or ``keep_in``: the plan gives those). The result still goes through the
-    scenario loader, which checks everything else."""
+    scenario loader, which checks everything else. ``name``: the plan's, in errors;
+    ``scenario_name``: the scenario's ``name`` unless the fleet gives one."""
     for key in _FLEET_FORBIDDEN:
         if key in fleet:
             raise ScenarioError(f"fleet: {key}", "comes from the plan; remove it from the fleet "
@@ -163,7 +165,7 @@ def scenario_from_plan(plan: Mapping[str, Any], fleet: Mapping[str, Any], *,
     items = _list(mission.get("items", []), f"{name}: mission.items")
 
     out: dict[str, Any] = {k: v for k, v in fleet.items()}
-    out.setdefault("name", name)
+    out.setdefault("name", scenario_name or name)
     out["origin"] = {"latitude_deg": home.latitude_deg, "longitude_deg": home.longitude_deg,
                      "altitude_m": home.altitude_m}
     waypoints: list[dict[str, Any]] = []

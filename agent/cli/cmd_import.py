@@ -64,7 +64,8 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError(str(args.fleet), "must be a mapping (a partial scenario)")
     if args.ceiling is not None and fleet.get("dimensions") != 3:
         raise ScenarioError("--ceiling", "only for 3D fleets")
-    data = scenario_from_plan(plan, fleet, ceiling_m=ceiling, name=args.out.stem)
+    data = scenario_from_plan(plan, fleet, ceiling_m=ceiling, name=args.plan.name,
+                              scenario_name=args.out.stem)
     scenario = scenario_from_dict(data, base_dir=args.fleet.parent, name=args.out.stem,
                                   source=str(args.out))
     header = (f"# Imported by `skein import` from {args.plan.name} with the fleet "
