@@ -159,8 +159,9 @@ def scenario_from_plan(plan: Mapping[str, Any], fleet: Mapping[str, Any], *,
     if len(home_raw) != 3:
         raise PlanFileError(f"{name}: mission.plannedHomePosition",
                             f"must be [latitude, longitude, altitude], got {len(home_raw)} values")
-    home = _geo(*(_number(x, f"{name}: mission.plannedHomePosition[{i}]")
-                  for i, x in enumerate(home_raw)), f"{name}: mission.plannedHomePosition")
+    lat, lon, alt = (_number(x, f"{name}: mission.plannedHomePosition[{i}]")
+                     for i, x in enumerate(home_raw))
+    home = _geo(lat, lon, alt, f"{name}: mission.plannedHomePosition")
     mission = _mapping(plan["mission"], f"{name}: mission")
     items = _list(mission.get("items", []), f"{name}: mission.items")
 

@@ -89,7 +89,8 @@ def test_fences_become_convex_obstacles_and_keep_in(tmp_path: Path) -> None:
     centre = _enu(c["center"][0], c["center"][1], HOME[2])[:2]
     t = np.linspace(0, 2 * math.pi, 720)
     rim = centre + c["radius"] * np.column_stack([np.cos(t), np.sin(t)])
-    assert np.all(circle.A @ rim.T <= circle.b[:, None] + 1e-9)
+    slack = circle.b[:, None] - circle.A @ rim.T
+    assert np.all(slack >= -1e-9)
     # The inclusion polygon: keep_in, its vertices within a centimetre of pymap3d's.
     assert s.keep_in is not None
     want = np.array([_enu(lat, lon, HOME[2])[:2] for lat, lon in fence["polygons"][0]["polygon"]])

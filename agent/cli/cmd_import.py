@@ -72,7 +72,8 @@ def run(args: argparse.Namespace) -> int:
               f"{args.fleet.name}.\n# Positions are WGS-84 (geo: [lat, lon, alt AMSL]), "
               f"converted at load to ENU metres at the origin.\n")
     args.out.parent.mkdir(parents=True, exist_ok=True)
-    args.out.write_text(header + yaml.safe_dump(data, sort_keys=False, width=100, default_flow_style=None))
+    text = yaml.safe_dump(data, sort_keys=False, width=100, default_flow_style=None)
+    args.out.write_text(header + text)
     print(f"{len(scenario.waypoints)} waypoints, {len(scenario.obstacles)} obstacles"
           f"{', a keep-in' if scenario.keep_in is not None else ''}, "
           f"{len(scenario.vehicles)} vehicles")
