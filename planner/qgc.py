@@ -59,6 +59,10 @@ DEFAULT_FENCE_CEILING_M = 120.0
 
 MAX_PLAN_BYTES = 8 * 1024 * 1024
 """A .plan larger than this is refused before it is parsed."""
+MAX_FENCE_VERTICES = 100
+"""Vertices of one fence polygon (splitting one into convex parts is cubic in them)."""
+MAX_FENCES = 200
+"""Fence polygons plus circles in one plan."""
 
 _FLEET_FORBIDDEN = ("origin", "waypoints", "keep_in")
 
@@ -265,11 +269,19 @@ def _fences(fence: Mapping[str, Any], home: GeoPoint, dim: int, ceiling_m: float
         raise PlanFileError(f"{path}.version", f"must be 2, got {_show(fence.get('version'))}")
     obstacles: list[dict[str, Any]] = []
     inclusion: list[tuple[str, np.ndarray]] = []
-    for i, raw in enumerate(_list(fence.get("polygons", []), f"{path}.polygons")):
+    polygons = _list(fence.get("polygons", []), f"{path}.polygons")
+    circles = _list(fence.get("circles", []), f"{path}.circles")
+    if len(polygons) + len(circles) > MAX_FENCES:
+        raise PlanFileError(path, f"at most {MAX_FENCES} polygons and circles, got "
+                                  f"{len(polygons) + len(circles)}")
+    for i, raw in enumerate(polygons):
         at = f"{path}.polygons[{i}]"
         poly = _mapping(raw, at)
-        pts = [_lat_lon(p, f"{at}.polygon[{k}]")
-               for k, p in enumerate(_list(poly.get("polygon"), f"{at}.polygon"))]
+        ring_raw = _list(poly.get("polygon"), f"{at}.polygon")
+        if len(ring_raw) > MAX_FENCE_VERTICES:
+            raise PlanFileError(f"{at}.polygon", f"at most {MAX_FENCE_VERTICES} vertices, got "
+                                                 f"{len(ring_raw)}")
+        pts = [_lat_lon(p, f"{at}.polygon[{k}]") for k, p in enumerate(ring_raw)]
         ring = _enu_ring(pts, home, f"{at}.polygon")
         try:
             if _inclusion(poly, at):
@@ -282,7 +294,7 @@ def _fences(fence: Mapping[str, Any], home: GeoPoint, dim: int, ceiling_m: float
             suffix = "" if len(parts) == 1 else f"-{k + 1}"
             obstacles.append({"id": f"fence-polygon-{i + 1}{suffix}", **_rows(part, dim,
                                                                               ceiling_m)})
-    for i, raw in enumerate(_list(fence.get("circles", []), f"{path}.circles")):
+    for i, raw in enumerate(circles):
         at = f"{path}.circles[{i}]"
         circle = _mapping(_mapping(raw, at).get("circle"), f"{at}.circle")
         lat, lon = _lat_lon(circle.get("center"), f"{at}.circle.center")

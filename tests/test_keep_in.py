@@ -162,3 +162,15 @@ def test_keep_in_field_errors_are_one_line_naming_the_field() -> None:
     s = scenario_from_dict({**DETOUR, "keep_in": {"A": [[0, -1], [0, 1], [1, 0], [-1, 0]],
                                                   "b": [8, 60, 110, 10]}})
     assert s.keep_in is not None and s.planning_keep_in() is not None
+
+
+def test_3d_keep_in_is_a_vertical_prism(tmp_path: Path) -> None:
+    # Round the hill: south without a keep-in (the example's own result), north with one.
+    data = yaml.safe_load((Path(__file__).parent.parent / "examples" / "paper-3d-hill.yaml")
+                          .read_text())
+    data["keep_in"] = {"vertices": [[0, 52], [240, 52], [240, 140], [0, 140]]}
+    result = _plan(tmp_path, data, "hill")
+    assert result["completed"]
+    pos = np.array(result["flights"]["uav1"]["position"])
+    assert pos[:, 1].min() >= 53.0 - 1e-6  # the south edge, moved in by the 1 m margin
+    assert pos[:, 1].max() > 80.0  # north of the hill, not over it (altitude weight 1)
