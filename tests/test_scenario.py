@@ -54,6 +54,9 @@ def base_3d() -> dict[str, Any]:
 
 def test_examples_load() -> None:
     for path in sorted(EXAMPLES.glob("*.yaml")):
+        if path.stem.endswith("-fleet"):  # a fleet for `skein import` (tests/test_qgc.py)
+            assert path.with_name(path.stem.removesuffix("-fleet") + ".plan").is_file()
+            continue
         s = load_scenario(path)
         assert s.vehicles and s.waypoints, path
         assert s.dim in (2, 3)
