@@ -13,15 +13,18 @@ from comms.messages import ObstacleDiscovered
 from comms.obstacles import ObstacleMessageError, polytope_of
 from planner.geometry import Polytope
 from planner.scenario import Scenario
+from planner.tasking import assignment_obstacles as tasking_obstacles
 from planner.tasking import greedy_routes, push_out
 
 
 def assignment_obstacles(
     scenario: Scenario, discovered: Mapping[str, ObstacleDiscovered]
 ) -> tuple[Polytope, ...]:
-    """Known obstacles (enlarged), terrain, and every discovered one (a scenario obstacle
-    by its id, else as reported; a report that does not fit the scenario is left out)."""
-    obstacles = list(scenario.planning_obstacles(known_only=True))
+    """What the offline assignment routes around (:func:`planner.tasking.assignment_obstacles`:
+    known obstacles enlarged, terrain, the outside of the keep-in), and every discovered
+    one (a scenario obstacle by its id, else as reported; a report that does not fit the
+    scenario is left out)."""
+    obstacles = list(tasking_obstacles(scenario))
     unknown = {o.id: o for o in scenario.enlarged_obstacles() if not o.known}
     for report in discovered.values():
         with contextlib.suppress(ObstacleMessageError):

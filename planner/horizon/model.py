@@ -58,6 +58,7 @@ from numpy.typing import NDArray
 
 from planner.geometry import EPS
 from planner.horizon.floors import terrain_floors
+from planner.horizon.keep_in import add_keep_in_rows
 from planner.horizon.limits import directions, inscribed_factor, polygon_rows
 from planner.horizon.prune import (
     boxes_overlap,
@@ -253,6 +254,10 @@ def build_step_model(inp: StepInput, reference: Reference | None = None) -> Step
                               st.o.dt, st.o.speed_sides, st.o.accel_sides, st.o.smoothing)
     L = _add_line_column_and_altitude(B, st, P)
     sigma_cols = _add_floor_recovery(B, st, P)
+    if st.inp.keep_in is not None:  # every sample inside the keep-in (planner.horizon.keep_in)
+        sigma_cols.append(add_keep_in_rows(B, P, st.inp.position, st.reach.p_lo,
+                                           st.reach.p_hi, st.inp.keep_in,
+                                           st.o.recovery_weight, st.o.prune))
     g = _add_goal_reach(B, st, P, V)
     if st.mode == StepMode.SWITCH and (g >= 0).any():
         _add_second_arrival(B, P, g, inp.goals[1].position, st.reach, st.eps_goal, st.o.dt,
