@@ -21,6 +21,7 @@ code 2 on the command line). Relative paths are relative to the config file.
     link_timeout_s: 1.0                   # no telemetry for this long [s, wall]: link lost
     connect_timeout_s: 30.0               # wait this long for the autopilot at start [s, wall]
     recording_max_file_mb: 64             # rotate the recording into a new part at this size
+    start_tolerance_m: 5.0                # refuse to arm farther than this from the start [m]
 """
 
 from __future__ import annotations
@@ -81,6 +82,9 @@ class AgentConfig:
     connect_timeout_s: float = 30.0
     recording_max_file_mb: float = 64.0
     """A recording file this large is finished and the next part begun [MiB]."""
+    start_tolerance_m: float = 5.0
+    """Before arming, the vehicle must stand this close to its scenario start (horizontally,
+    in the scenario frame through the vehicle's global origin) [m]."""
 
     @property
     def recording_max_file_bytes(self) -> int:
@@ -183,13 +187,15 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
                                 "connect_timeout_s", 0.5, 3600.0)
     max_file_mb = _in_range(top.get("recording_max_file_mb", as_float, 64.0),
                             "recording_max_file_mb", 1.0, 65536.0)
+    start_tolerance = _in_range(top.get("start_tolerance_m", as_float, 5.0),
+                                "start_tolerance_m", 0.1, 1000.0)
     top.done()
     return AgentConfig(
         uav_id=str(file_uav), scenario=scenario, mavlink_url=str(url), zenoh=zenoh, swarm=swarm,
         recording=recording, time_scale=time_scale, takeoff=takeoff,
         takeoff_altitude_m=takeoff_alt, budget_s=budget_s, setpoint_rate_hz=sp_rate,
         state_rate_hz=st_rate, link_timeout_s=link_timeout, connect_timeout_s=connect_timeout,
-        recording_max_file_mb=max_file_mb,
+        recording_max_file_mb=max_file_mb, start_tolerance_m=start_tolerance,
     )
 
 

@@ -238,6 +238,8 @@ class AgentCore:
         self._base_mode = AgentMode.STARTING
         self._detail = ""
         self.stalled = False
+        self.refused = False
+        """Refused to fly at bring-up (`refuse`): it never will in this run."""
         self.link_lost = False
         self.in_offboard = False
         self._offboard_since = -math.inf
@@ -385,6 +387,16 @@ class AgentCore:
         self._base_mode = AgentMode.IDLE
         self._detail = "on the ground: waiting for take-off"
         return BringUp.WAIT
+
+    def refuse(self, why: str) -> Outbox:
+        """The vehicle may not fly (no global origin, away from its start, no fence): the
+        agent stays idle on the ground, `why` in its log and its status."""
+        self._base_mode = AgentMode.IDLE
+        self._detail = why
+        self.refused = True
+        out = Outbox(status_now=True)
+        out.say(logging.ERROR, f"{self.uav_id}: {why}")
+        return out
 
     def hold_setpoint(self, tel: VehicleTelemetry) -> Vector3:
         """Zero velocity (in 2D: the vertical speed that keeps the hold altitude)."""

@@ -41,6 +41,7 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import logging
+import math
 import time
 from datetime import UTC, datetime
 from pathlib import Path
@@ -58,6 +59,8 @@ from agent.agent_core import (
     VisitRecord,
 )
 from agent.flight_recorder import AgentRecorder, NullRecorder, open_recorder
+from agent.frame_map import FrameMap, scenario_origin, start_error
+from agent.geofence import fence_areas
 from agent.peers import PeerTable
 from agent.planning_worker import PlanningWorker, PlanOutcome
 from agent.route import RouteState
@@ -327,6 +330,8 @@ class UavAgent:
     async def _control_loop(self) -> None:
         await self._bring_up()
         self._bringing_up = False
+        if self.core.refused:  # never flies: keep publishing state and status till stopped
+            await asyncio.Event().wait()
         loop = asyncio.get_running_loop()
         period = 1.0 / self.config.setpoint_rate_hz
         next_t = loop.time()
@@ -346,8 +351,17 @@ class UavAgent:
         tel = await vehicle.wait_for(
             lambda t: t.position_enu_m is not None and t.in_air is not None
             and t.armed is not None, self.config.connect_timeout_s, "first telemetry")
+        why = await self._align_frames()
+        if why is not None:
+            self._do(core.refuse(why))
+            return
+        tel = vehicle.telemetry
         how = core.bring_up(tel, self.config.takeoff)
         if how is BringUp.TAKE_OFF:
+            why = await self._pre_arm_checks()
+            if why is not None:
+                self._do(core.refuse(why))
+                return
             ground_up = tel.position_enu_m[2] if tel.position_enu_m is not None else 0.0
             await vehicle.arm()
             altitude = await vehicle.takeoff(altitude_m=self.config.takeoff_altitude_m)
@@ -359,6 +373,42 @@ class UavAgent:
             position = vehicle.telemetry.position_enu_m
             core.hold_up_m = position[2] if position is not None else None
         await self._start_offboard()
+
+    async def _align_frames(self) -> str | None:
+        """Read the autopilot's global origin and map its local frame to the scenario's
+        (`agent.frame_map`); why not, if it cannot."""
+        vehicle = self._vehicle()
+        origin = await vehicle.read_global_origin(min(10.0, self.config.connect_timeout_s))
+        if origin is None:
+            return "vehicle has no global origin (GPS_GLOBAL_ORIGIN): refusing to fly"
+        frame_map = FrameMap(origin, scenario_origin(self.scenario.origin))
+        vehicle.set_frame_map(frame_map)
+        e, n, u = frame_map.offset_enu_m
+        _log.info("%s: vehicle origin %.7f, %.7f, %.1f m is at (%.1f, %.1f, %.1f) in the "
+                  "scenario frame", self.uav_id, origin.latitude_deg, origin.longitude_deg,
+                  origin.altitude_m, e, n, u)
+        return None
+
+    async def _pre_arm_checks(self) -> str | None:
+        """Before arming: the vehicle at its start, and its fence uploaded; why not."""
+        vehicle = self._vehicle()
+        frame_map = vehicle.frame_map
+        position = vehicle.telemetry.position_enu_m
+        start = self.scenario.vehicles[self.scenario.vehicle_index(self.uav_id)].start
+        why = start_error(position if position is not None else (math.nan, math.nan), start,
+                          self.config.start_tolerance_m)
+        if why is not None or frame_map is None:
+            return why
+        areas = fence_areas(self.scenario)
+        try:
+            await vehicle.upload_fence([(a.inclusion, a.geodetic(frame_map.scenario_origin))
+                                        for a in areas])
+        except (VehicleError, ValueError) as exc:
+            return f"{exc}: refusing to fly without the autopilot's fence"
+        if areas:
+            _log.info("%s: fence of %d polygons uploaded to the autopilot", self.uav_id,
+                      len(areas))
+        return None
 
     async def _start_offboard(self) -> None:
         vehicle = self._vehicle()

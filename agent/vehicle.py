@@ -10,7 +10,11 @@
         await vehicle.land()
 
 Everything the caller sees is in the planner's ENU frame (x east, y north,
-z up); `planner.frames` converts to and from MAVLink's NED. Nothing non-finite
+z up); `planner.frames` converts to and from MAVLink's NED. Positions are the
+autopilot's local ones until `set_frame_map` gives the map from its local frame
+(at its EKF origin, `read_global_origin`) to the scenario's (`agent.frame_map`);
+from then on every position in and out goes through it. `upload_fence` gives the
+autopilot a fence (MAVSDK's geofence plugin). Nothing non-finite
 or beyond `SpeedLimits` reaches the autopilot: a setpoint with NaN or infinity
 is refused (and the last valid one stays in force, MAVSDK re-sends it at 20 Hz,
 so the caller should brake or hold), an over-limit one is scaled down; both are
@@ -38,11 +42,21 @@ from typing import Any
 import mavsdk
 from mavsdk.asyncio import ComponentType, Configuration, Mavsdk, MavsdkConnectionError
 from mavsdk.asyncio.plugins.action import ActionAsync, ActionError
+from mavsdk.asyncio.plugins.geofence import (
+    FenceType,
+    GeofenceAsync,
+    GeofenceData,
+    GeofenceError,
+    Point,
+    Polygon,
+)
 from mavsdk.asyncio.plugins.offboard import OffboardAsync, OffboardError, VelocityNedYaw
-from mavsdk.asyncio.plugins.telemetry import TelemetryAsync
+from mavsdk.asyncio.plugins.telemetry import TelemetryAsync, TelemetryError
 
+from agent.frame_map import FrameMap
 from comms.autopilot_reports import parse_refusal
 from planner.frames import Vector3, enu_to_ned, ned_to_enu, yaw_enu_to_ned
+from planner.geo import GeoError, GeoPoint
 
 _log = logging.getLogger(__name__)
 _mavsdk_log = logging.getLogger("mavsdk")
@@ -112,7 +126,9 @@ def limit_velocity(velocity_enu: Sequence[float], limits: SpeedLimits) -> tuple[
 class VehicleTelemetry:
     """The latest telemetry; None (or "UNKNOWN") until the first value arrives.
 
-    position_enu_m / velocity_enu_m_s: local position and velocity, ENU.
+    position_enu_m / velocity_enu_m_s: position and velocity, ENU: in the scenario frame
+        once a frame map is set (`MavsdkVehicle.set_frame_map`), the autopilot's local
+        frame before.
     heading_ned_deg: compass heading (clockwise from north).
     flight_mode / landed_state: MAVSDK's enum names, e.g. "OFFBOARD", "HOLD"; "IN_AIR".
     connected: MAVSDK's view of the link (heartbeats).
@@ -192,6 +208,9 @@ class MavsdkVehicle:
         self._action: ActionAsync | None = None
         self._offboard: OffboardAsync | None = None
         self._telemetry_plugin: TelemetryAsync | None = None
+        self._geofence: GeofenceAsync | None = None
+        self._frame_map: FrameMap | None = None
+        self._last_ned: Vector3 | None = None
 
     # ---- lifetime ------------------------------------------------------------------
 
@@ -217,6 +236,7 @@ class MavsdkVehicle:
             self._action = ActionAsync(system)
             self._offboard = OffboardAsync(system)
             self._telemetry_plugin = TelemetryAsync(system)
+            self._geofence = GeofenceAsync(system)
             stack.callback(self._destroy_plugins)
             stack.push_async_callback(self._stop_subscriptions)
             self._telemetry = replace(self._telemetry, connected=await system.is_connected())
@@ -256,10 +276,10 @@ class MavsdkVehicle:
             _log.error("telemetry feed %s failed: %r", task.get_name(), task.exception())
 
     def _destroy_plugins(self) -> None:
-        for plugin in (self._action, self._offboard, self._telemetry_plugin):
+        for plugin in (self._action, self._offboard, self._telemetry_plugin, self._geofence):
             if plugin is not None:
                 plugin.destroy()
-        self._action = self._offboard = self._telemetry_plugin = None
+        self._action = self._offboard = self._telemetry_plugin = self._geofence = None
 
     def _subscribe(
         self,
@@ -269,9 +289,11 @@ class MavsdkVehicle:
     ) -> None:
         def pv(data: Any) -> dict[str, Any]:
             p, v = data.position, data.velocity
+            self._last_ned = (float(p.north_m), float(p.east_m), float(p.down_m))
             return {
-                "position_enu_m": ned_to_enu((p.north_m, p.east_m, p.down_m)),
-                "velocity_enu_m_s": ned_to_enu((v.north_m_s, v.east_m_s, v.down_m_s)),
+                "position_enu_m": self._to_scenario(self._last_ned),
+                "velocity_enu_m_s": FrameMap.velocity_to_scenario(
+                    (v.north_m_s, v.east_m_s, v.down_m_s)),
             }
 
         feeds: list[tuple[Callable[[], AsyncIterator[Any]], Callable[[Any], dict[str, Any]]]] = [
@@ -327,6 +349,58 @@ class MavsdkVehicle:
         _log.warning("autopilot refused %d commands from system %d: a second commander on "
                      "the link", count, system_id)
         return {"foreign_commands": {**known, system_id: count}}
+
+    # ---- frames --------------------------------------------------------------------
+
+    def _to_scenario(self, ned_m: Vector3) -> Vector3:
+        fm = self._frame_map
+        return ned_to_enu(ned_m) if fm is None else fm.position_to_scenario(ned_m)
+
+    @property
+    def frame_map(self) -> FrameMap | None:
+        return self._frame_map
+
+    async def read_global_origin(self, timeout_s: float = 10.0) -> GeoPoint | None:
+        """The autopilot's EKF origin (GPS_GLOBAL_ORIGIN, through MAVSDK's telemetry), or
+        None if it has none (a refused request, no answer within `timeout_s`, or values
+        out of range)."""
+        tel = self._require(self._telemetry_plugin)
+        try:
+            async with asyncio.timeout(timeout_s):
+                origin = await tel.get_gps_global_origin()
+            return GeoPoint(float(origin.latitude_deg), float(origin.longitude_deg),
+                            float(origin.altitude_m))
+        except (TelemetryError, TimeoutError, GeoError) as exc:
+            _log.warning("no global origin from the autopilot: %s", exc)
+            return None
+
+    def set_frame_map(self, frame_map: FrameMap) -> None:
+        """From now on, positions are in the scenario frame through `frame_map`."""
+        self._frame_map = frame_map
+        if self._last_ned is not None:
+            self._telemetry = replace(self._telemetry,
+                                      position_enu_m=self._to_scenario(self._last_ned))
+
+    async def upload_fence(
+        self, polygons: Sequence[tuple[bool, Sequence[tuple[float, float]]]]
+    ) -> None:
+        """Give the autopilot its fence: (inclusion, [(latitude, longitude) deg, ...]) per
+        polygon (MAVSDK's geofence plugin; an empty list clears the fence)."""
+        geofence = self._require(self._geofence)
+        for _, vertices in polygons:
+            if len(vertices) < 3 or not all(_is_finite(v) for v in vertices):
+                raise ValueError("a fence polygon needs at least 3 finite vertices")
+        data = GeofenceData(polygons=[
+            Polygon([Point(lat, lon) for lat, lon in vertices],
+                    FenceType.INCLUSION if inclusion else FenceType.EXCLUSION)
+            for inclusion, vertices in polygons])
+        try:
+            if polygons:
+                await geofence.upload_geofence(data)
+            else:
+                await geofence.clear_geofence()
+        except GeofenceError as exc:
+            raise VehicleError(f"fence upload failed: {exc.result.name}") from exc
 
     # ---- state ---------------------------------------------------------------------
 

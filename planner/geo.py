@@ -59,6 +59,11 @@ def check_geodetic(latitude_deg: float, longitude_deg: float, altitude_m: float)
         raise GeoError("altitude", f"must be in [-1000, 20000] m, got {altitude_m:g}")
 
 
+DEFAULT_ORIGIN = GeoPoint(47.397742, 8.545594, 488.0)
+"""Where a scenario without an ``origin`` lies: PX4 SITL's default home (Zurich). The
+simulator puts its vehicles there and the agent reads the scenario frame there."""
+
+
 def geodetic_to_enu(point: GeoPoint, origin: GeoPoint) -> tuple[float, float, float]:
     """`point` in the ENU frame tangent at `origin` [m]."""
     e, n, u = pymap3d.geodetic2enu(point.latitude_deg, point.longitude_deg, point.altitude_m,
@@ -107,6 +112,7 @@ def scenario_to_local(enu_m: tuple[float, float, float], vehicle_origin: GeoPoin
 
 
 __all__ = [
+    "DEFAULT_ORIGIN",
     "GeoError",
     "GeoPoint",
     "check_geodetic",

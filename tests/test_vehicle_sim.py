@@ -136,12 +136,13 @@ def test_bad_param_override_raises() -> None:
 
 
 def test_geodesy_round_trip_and_scale() -> None:
-    north = ned_to_geodetic(1000.0, 0.0, 0.0, DEFAULT_ORIGIN)
-    # 1 km north is 1000 / 6371000 rad of latitude.
-    assert north.lat_deg - DEFAULT_ORIGIN.lat_deg == pytest.approx(math.degrees(1000 / 6.371e6))
-    assert north.lon_deg == pytest.approx(DEFAULT_ORIGIN.lon_deg, abs=1e-12)
-    point = ned_to_geodetic(1000.0, -250.0, -30.0, DEFAULT_ORIGIN)
-    assert point.alt_m == pytest.approx(DEFAULT_ORIGIN.alt_m + 30.0)
+    north = ned_to_geodetic((1000.0, 0.0, 0.0), DEFAULT_ORIGIN)
+    # 1 km north on the WGS-84 meridian at 47.4 deg: 1000 / M rad, M = 6 370 054 m.
+    dlat = north.latitude_deg - DEFAULT_ORIGIN.latitude_deg
+    assert dlat == pytest.approx(math.degrees(1000 / 6_370_054), rel=1e-4)
+    assert north.longitude_deg == pytest.approx(DEFAULT_ORIGIN.longitude_deg, abs=1e-12)
+    point = ned_to_geodetic((1000.0, -250.0, -30.0), DEFAULT_ORIGIN)
+    assert point.altitude_m == pytest.approx(DEFAULT_ORIGIN.altitude_m + 30.0, abs=0.1)
     back = geodetic_to_ned(point, DEFAULT_ORIGIN)
     assert back == pytest.approx((1000.0, -250.0, -30.0), abs=1e-6)
     assert geodetic_to_ned(DEFAULT_ORIGIN, DEFAULT_ORIGIN) == pytest.approx((0.0, 0.0, 0.0))
@@ -317,8 +318,8 @@ def test_telemetry_rates(rig: Rig) -> None:
     assert abs(counts["EXTENDED_SYS_STATE"] - 16) <= 2
     assert counts["SYS_STATUS"] >= 4 and counts["HOME_POSITION"] >= 2
     gpi = of_type(got, "GLOBAL_POSITION_INT")[-1]
-    assert gpi.lat == round(DEFAULT_ORIGIN.lat_deg * 1e7)
-    assert gpi.alt == round(DEFAULT_ORIGIN.alt_m * 1000) and gpi.relative_alt == 0
+    assert gpi.lat == round(DEFAULT_ORIGIN.latitude_deg * 1e7)
+    assert gpi.alt == round(DEFAULT_ORIGIN.altitude_m * 1000) and gpi.relative_alt == 0
 
 
 @pytest.mark.integration

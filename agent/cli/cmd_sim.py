@@ -5,6 +5,7 @@ from __future__ import annotations
 import argparse
 from pathlib import Path
 
+from planner.geo import GeoPoint
 from replay.sim.commanders import DEFAULT_COMMANDERS
 from replay.sim.fleet import DEFAULT_2D_ALTITUDE_M
 
@@ -23,6 +24,16 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--stats", type=Path, default=None, metavar="FILE",
                    help="at exit, also write each vehicle's figures to FILE as JSON "
                         "(replay.sim.stats; skein swarm reads it)")
+    p.add_argument("--shared-origin", action="store_true",
+                   help="one EKF origin for all vehicles, the scenario's: local positions in "
+                        "the scenario frame (as recordings made before per-vehicle origins); "
+                        "default: each vehicle's origin at its own home, as PX4's")
+    p.add_argument("--home", action="append", default=[], metavar="UAV=LAT,LON,ALT",
+                   help="UAV's home and EKF origin [deg, deg, m AMSL] instead of the ground "
+                        "below its scenario start (repeatable)")
+    p.add_argument("--no-global-origin", action="append", default=[], metavar="UAV",
+                   help="UAV publishes no GPS_GLOBAL_ORIGIN (a vehicle whose EKF has none; "
+                        "repeatable)")
     p.add_argument("--commanders", type=int, nargs="+", default=list(DEFAULT_COMMANDERS),
                    metavar="SYSID",
                    help="MAVLink system ids whose commands and setpoints the vehicles obey "
@@ -30,20 +41,42 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "are refused, counted and reported in a STATUSTEXT")
 
 
+def parse_home(text: str) -> tuple[str, GeoPoint]:
+    """``UAV=LAT,LON,ALT`` as (uav, point); ScenarioError naming ``--home`` if malformed."""
+    from planner.fields import ScenarioError
+    from planner.geo import GeoError
+
+    uav, sep, rest = text.partition("=")
+    parts = rest.split(",")
+    if not sep or not uav or len(parts) != 3:
+        raise ScenarioError("--home", f"must be UAV=LAT,LON,ALT, got {text!r}")
+    try:
+        return uav, GeoPoint(*(float(x) for x in parts))
+    except ValueError as exc:  # float() or GeoError
+        why = str(exc) if isinstance(exc, GeoError) else f"must be numbers, got {rest!r}"
+        raise ScenarioError(f"--home {uav}", why) from None
+
+
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from planner.fields import ScenarioError
     from planner.scenario import load_scenario
-    from replay.sim.fleet import run_vehicles, vehicle_specs
+    from replay.sim.fleet import SimSpecError, run_vehicles, vehicle_specs
     from replay.sim.stats import report_stats
 
     scenario = load_scenario(args.scenario)
     if not all(1 <= s <= 255 for s in args.commanders):
         raise ScenarioError("--commanders", f"system ids must be in 1..255, got "
                                             f"{args.commanders}")
-    specs = [replace(s, commanders=tuple(args.commanders))
-             for s in vehicle_specs(scenario, args.base_port, args.altitude_2d)]
+    homes = dict(parse_home(h) for h in args.home)
+    try:
+        built = vehicle_specs(scenario, args.base_port, args.altitude_2d,
+                              shared_origin=args.shared_origin, homes=homes,
+                              without_origin=args.no_global_origin)
+    except SimSpecError as exc:
+        raise ScenarioError("--home" if args.home else "vehicles", str(exc)) from None
+    specs = [replace(s, commanders=tuple(args.commanders)) for s in built]
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)
     report_stats(run_vehicles(specs, args.time_scale), path=args.stats)

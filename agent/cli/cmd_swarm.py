@@ -41,6 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-offline", action="store_true",
                    help="skip the offline plan of the same assignment in the summary")
     p.add_argument("--no-plot", action="store_true", help="do not draw the flown tracks")
+    p.add_argument("--shared-origin", action="store_true",
+                   help="the simulated vehicles share the scenario's EKF origin (skein sim "
+                        "--shared-origin); default: each at its own home, as PX4's")
+    p.add_argument("--home", action="append", default=[], metavar="UAV=LAT,LON,ALT",
+                   help="a simulated UAV's home and EKF origin (skein sim --home; repeatable)")
 
 
 class LogTail:
@@ -114,7 +119,9 @@ def run(args: argparse.Namespace) -> int:
         options = SwarmOptions(
             scenario=args.scenario, out_dir=out_dir, time_scale=args.time_scale,
             swarm=args.swarm, land=args.land, fleet_timeout_s=args.fleet_timeout,
-            record=not args.no_record)
+            record=not args.no_record,
+            sim_args=(*(["--shared-origin"] if args.shared_origin else []),
+                      *(x for h in args.home for x in ("--home", h))))
     except SwarmError as exc:
         raise ScenarioError("options", str(exc)) from None
 

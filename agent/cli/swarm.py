@@ -107,6 +107,8 @@ class SwarmOptions:
     """Every agent records its solves to OUT/<uav>.mcap."""
     leader_args: tuple[str, ...] = ()
     """Extra arguments for `skein leader` (e.g. ("--stale-after", "2"))."""
+    sim_args: tuple[str, ...] = ()
+    """Extra arguments for `skein sim` (e.g. ("--shared-origin",) or ("--home", "uav1=...")."""
     agent_settings: Mapping[str, Any] = field(default_factory=lambda: MappingProxyType({}))
     """Extra keys for every agent's config file (agent.agent_config)."""
     python: str = sys.executable
@@ -288,7 +290,8 @@ class LocalSwarm:
         self.started_at = time.monotonic()
         self.sim = await self._spawn("sim", [
             "sim", str(self.scenario_path), "--base-port", str(self.base_port),
-            "--time-scale", f"{self.options.time_scale:g}", "--stats", str(self._sim_stats)])
+            "--time-scale", f"{self.options.time_scale:g}", "--stats", str(self._sim_stats),
+            *self.options.sim_args])
         for i, uav_id in enumerate(self.uav_ids):
             config = self._write_agent_config(uav_id, self.base_port + i)
             self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])

@@ -6,8 +6,12 @@ side is `udpout:127.0.0.1:PORT`, the agent connects with
 agents. One thread serves every vehicle: it sleeps in `select` until a socket is
 readable or a telemetry message is due.
 
-Specs are plain data so that this module knows nothing of scenarios: the caller
-converts a scenario's ENU start positions with `planner.frames.enu_to_ned`.
+Specs are plain data; :func:`vehicle_specs` makes them from a scenario. As on PX4, each
+vehicle has by default its own EKF origin at its home (where it stands at start, its local
+position (0, 0, 0)): the geodetic point of its scenario start (ground below it) in the
+scenario's frame (its ``origin``, else `planner.geo.DEFAULT_ORIGIN`, PX4 SITL's home), or a
+home given per vehicle. ``shared_origin`` gives them all the scenario's origin instead, their
+local positions then being the scenario frame's (in NED), as before per-vehicle origins.
 """
 
 from __future__ import annotations
@@ -24,6 +28,7 @@ from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 from planner.frames import enu_to_ned
+from planner.geo import enu_to_geodetic, geodetic_to_enu
 from replay.sim.autopilot import PointMassAutopilot, VehicleLimits
 from replay.sim.clock import Clock, RealTimeClock
 from replay.sim.commanders import DEFAULT_COMMANDERS
@@ -67,6 +72,10 @@ class VehicleSpec:
     params: Mapping[str, float] = field(default_factory=lambda: MappingProxyType({}))
     commanders: tuple[int, ...] = DEFAULT_COMMANDERS
     """System ids whose commands it obeys besides its own (`replay.sim.commanders`)."""
+    origin: GeoPoint | None = None
+    """Its EKF origin (local NED (0, 0, 0)); None: the fleet's origin."""
+    publish_origin: bool = True
+    """False: a vehicle without a global origin (no GPS_GLOBAL_ORIGIN)."""
 
     def __post_init__(self) -> None:
         if not 0 < self.port < 65536:
@@ -116,8 +125,9 @@ def build_vehicle(
     except ValueError as exc:
         raise SimSpecError(f"{spec.uav_id}: {exc}") from exc
     return MavlinkVehicle(
-        model, UdpLink(spec.vehicle_url), clock, system_id=spec.system_id, origin=origin,
-        commanders=spec.commanders,
+        model, UdpLink(spec.vehicle_url), clock, system_id=spec.system_id,
+        origin=spec.origin if spec.origin is not None else origin,
+        commanders=spec.commanders, publish_origin=spec.publish_origin,
     )
 
 
@@ -247,18 +257,60 @@ def run_vehicles(
         runner.close()
 
 
-def vehicle_specs(scenario: Scenario, base_port: int, altitude_2d: float) -> list[VehicleSpec]:
-    """One :class:`replay.sim.fleet.VehicleSpec` per UAV, standing on the ground below its start."""
+def scenario_origin(scenario: Scenario) -> GeoPoint:
+    """The geodetic point of the scenario frame's (0, 0, 0): its ``origin`` or the default."""
+    return scenario.origin if scenario.origin is not None else DEFAULT_ORIGIN
+
+
+def vehicle_specs(
+    scenario: Scenario,
+    base_port: int,
+    altitude_2d: float,
+    *,
+    shared_origin: bool = False,
+    homes: Mapping[str, GeoPoint] | None = None,
+    without_origin: Iterable[str] = (),
+) -> list[VehicleSpec]:
+    """One :class:`VehicleSpec` per UAV, standing on the ground below its start.
+
+    By default each has its EKF origin at its home: ``homes[uav]`` if given (it then stands
+    there, wherever its scenario start is), else the ground below its scenario start. With
+    ``shared_origin`` all share the scenario's origin (``homes`` is then refused). UAVs in
+    ``without_origin`` publish no global origin.
+    """
+    homes = dict(homes or {})
+    unknown = set(homes) | set(without_origin)
+    unknown -= {v.id for v in scenario.vehicles}
+    if unknown:
+        raise SimSpecError(f"no UAV {sorted(unknown)[0]!r} in the scenario")
+    if shared_origin and homes:
+        raise SimSpecError("a home per vehicle needs per-vehicle origins (not --shared-origin)")
+    origin = scenario_origin(scenario)
+    withheld = set(without_origin)
     specs = []
     for i, v in enumerate(scenario.vehicles):
         x, y = v.start[0], v.start[1]
         t = scenario.terrain
         ground = t.height_at(x, y) if t is not None and t.contains_xy(x, y) else 0.0
         takeoff = altitude_2d if scenario.dim == 2 else max(1.0, v.start[2] - ground)
-        north, east, down = enu_to_ned((x, y, ground))
+        home = origin
+        if shared_origin:
+            north, east, down = enu_to_ned((x, y, ground))
+        else:
+            north, east, down = 0.0, 0.0, 0.0
+            given = homes.get(v.id)
+            if given is None:
+                home = enu_to_geodetic((x, y, ground), origin)
+            else:
+                home = given
+                hx, hy, _ = geodetic_to_enu(home, origin)
+                if t is not None and t.contains_xy(hx, hy):
+                    ground = t.height_at(hx, hy)
+                    takeoff = altitude_2d if scenario.dim == 2 else max(1.0, v.start[2] - ground)
         specs.append(VehicleSpec(v.id, base_port + i, (float(north), float(east), float(down)),
                                  v.v_max, v.a_max, system_id=1 + i,
-                                 params={"MIS_TAKEOFF_ALT": float(takeoff)}))
+                                 params={"MIS_TAKEOFF_ALT": float(takeoff)}, origin=home,
+                                 publish_origin=v.id not in withheld))
     return specs
 
 

@@ -31,7 +31,21 @@ the ground station 255 and its own system id) may command it; commands and
 setpoints from any other system id are refused (a COMMAND_ACK DENIED for commands),
 counted in `VehicleStats.foreign_commands` and reported in a STATUSTEXT warning.
 
-Telemetry: LOCAL_POSITION_NED, GLOBAL_POSITION_INT (about `origin`), ATTITUDE,
+Frames, as PX4's: the vehicle's local NED frame is tangent at its EKF origin `origin`
+(by default its home, where it stands at start: local position (0, 0, 0)); LOCAL_POSITION_NED
+is relative to it, GPS_GLOBAL_ORIGIN reports it (latitude / longitude [deg·1e7], altitude
+[mm AMSL], 1 Hz and on request; a vehicle built with ``publish_origin=False`` has none:
+no GPS_GLOBAL_ORIGIN, no GLOBAL_POSITION_INT, a request for it fails), GLOBAL_POSITION_INT
+(lat / lon [deg·1e7], alt [mm AMSL], relative_alt [mm above home], vx/vy/vz [cm/s], hdg
+[cdeg], 10 Hz) and HOME_POSITION (lat / lon / alt as GLOBAL_POSITION_INT, x/y/z local [m],
+0.5 Hz, and on MAV_CMD_REQUEST_MESSAGE 242 or MAV_CMD_GET_HOME_POSITION) are computed from
+it through `replay.sim.geodesy`.
+
+The geofence (`replay.sim.fence`): the fence part of the mission protocol, and PX4's
+GF_ACTION 2: on entering a breach, in the air, the vehicle switches to hold (AUTO/LOITER,
+braking to a stop) and says so in a STATUSTEXT; arming inside a breach is denied.
+
+Telemetry: LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN, ATTITUDE,
 EXTENDED_SYS_STATE, SYS_STATUS, HOME_POSITION, GPS_RAW_INT at the rates in
 `DEFAULT_RATES_HZ` (changeable with SET_MESSAGE_INTERVAL), AUTOPILOT_VERSION on
 request.
@@ -54,6 +68,7 @@ from pymavlink.dialects.v20 import common as mavlink
 from replay.sim.autopilot import PARAMS, CommandResult, LandedState, Mode, PointMassAutopilot
 from replay.sim.clock import Clock, LockStepClock
 from replay.sim.commanders import DEFAULT_COMMANDERS, CommanderFilter
+from replay.sim.fence import FenceService
 from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint, geodetic_to_ned, ned_to_geodetic
 from replay.sim.udp_link import UdpLink
 
@@ -69,6 +84,7 @@ DEFAULT_RATES_HZ: Mapping[int, float] = {
     mavlink.MAVLINK_MSG_ID_ATTITUDE: 10.0,
     mavlink.MAVLINK_MSG_ID_GPS_RAW_INT: 1.0,
     mavlink.MAVLINK_MSG_ID_HOME_POSITION: 0.5,
+    mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN: 1.0,
 }
 
 _FORCE_MAGIC = 21196  # MAV_CMD_COMPONENT_ARM_DISARM param2 that forces it
@@ -79,6 +95,8 @@ _CAPABILITIES = (
     | mavlink.MAV_PROTOCOL_CAPABILITY_COMMAND_INT
     | mavlink.MAV_PROTOCOL_CAPABILITY_PARAM_FLOAT
     | mavlink.MAV_PROTOCOL_CAPABILITY_SET_POSITION_TARGET_LOCAL_NED
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_INT
+    | mavlink.MAV_PROTOCOL_CAPABILITY_MISSION_FENCE
 )
 _SENSORS = (
     mavlink.MAV_SYS_STATUS_SENSOR_3D_GYRO
@@ -128,6 +146,8 @@ class VehicleStats:
     messages: Mapping[str, int]
     handler_errors: int
     foreign_commands: Mapping[int, int] = field(default_factory=dict)
+    fence_breaches: int = 0
+    """Times the vehicle entered a fence breach in the air (and held)."""
 
 
 @dataclass(frozen=True)
@@ -152,6 +172,12 @@ def _int(value: float) -> int | None:
     return round(value)
 
 
+def _e7_mm(geo: GeoPoint) -> tuple[int, int, int]:
+    """MAVLink's integer position: latitude, longitude [deg·1e7], altitude [mm AMSL]."""
+    return (round(geo.latitude_deg * 1e7), round(geo.longitude_deg * 1e7),
+            round(geo.altitude_m * 1000.0))
+
+
 def _triple(values: np.ndarray) -> tuple[float, float, float]:
     return (float(values[0]), float(values[1]), float(values[2]))
 
@@ -170,15 +196,20 @@ class MavlinkVehicle:
         origin: GeoPoint = DEFAULT_ORIGIN,
         rates_hz: Mapping[int, float] | None = None,
         commanders: Collection[int] | None = None,
+        publish_origin: bool = True,
     ) -> None:
-        """``commanders``: the system ids whose commands and setpoints it obeys besides
-        its own (default: the agent's and the ground station's, `DEFAULT_COMMANDERS`)."""
+        """``origin``: the EKF origin, where local NED (0, 0, 0) is. ``commanders``: the
+        system ids whose commands and setpoints it obeys besides its own (default: the
+        agent's and the ground station's, `DEFAULT_COMMANDERS`). ``publish_origin``: False
+        simulates a vehicle without a global origin (no GPS_GLOBAL_ORIGIN nor
+        GLOBAL_POSITION_INT)."""
         self.model = model
         self.link = link
         self.clock = clock
         self.system_id = system_id
         self.component_id = component_id
         self.origin = origin
+        self.publish_origin = publish_origin
         self._mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
         self._mav.robust_parsing = True
         self._lock = threading.Lock()
@@ -187,6 +218,10 @@ class MavlinkVehicle:
 
         rates = dict(DEFAULT_RATES_HZ)
         rates.update(rates_hz or {})
+        if not publish_origin:
+            for msg_id in (mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN,
+                           mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT):
+                rates.pop(msg_id)
         self._intervals: dict[int, float | None] = {
             msg_id: (1.0 / hz if hz > 0 else None) for msg_id, hz in rates.items()
         }
@@ -202,6 +237,13 @@ class MavlinkVehicle:
             mavlink.MAVLINK_MSG_ID_HOME_POSITION: self._home_position,
             mavlink.MAVLINK_MSG_ID_AUTOPILOT_VERSION: self._autopilot_version,
         }
+        if publish_origin:
+            self._senders[mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN] = self._gps_global_origin
+        else:
+            del self._senders[mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT]
+        self.fence_service = FenceService(self._mav, self._send, origin)
+        self._breached = False
+        self._fence_breaches = 0
         self._param_names = list(PARAMS)
         self._last_announced: tuple[bool, Mode] | None = None
 
@@ -234,6 +276,7 @@ class MavlinkVehicle:
                         # A message with out-of-range fields: drop it, keep flying.
                         self._handler_errors += 1
                         _log.warning("dropped %s: %s", msg.get_type(), exc)
+            self._check_fence(link_now)
             last_sp = self.model.last_setpoint_link_s
             if self.model.check_offboard_loss(link_now) and last_sp is not None:
                 self._max_gap = max(self._max_gap, link_now - last_sp)
@@ -242,6 +285,21 @@ class MavlinkVehicle:
                     mavlink.MAV_SEVERITY_WARNING, text.encode("ascii")))
             self._send_due(link_now)
             return self._next_wakeup()
+
+    def _check_fence(self, link_now: float) -> None:
+        """PX4's GF_ACTION 2: hold on entering a breach in the air."""
+        m = self.model
+        fence = self.fence_service.fence
+        if fence.empty or not m.armed or m.on_ground:
+            self._breached = False
+            return
+        why = fence.breach(float(m.position[0]), float(m.position[1]))
+        if why is not None and not self._breached:
+            self._fence_breaches += 1
+            m.set_mode(Mode.LOITER, link_now)
+            self._send(self._mav.statustext_encode(
+                mavlink.MAV_SEVERITY_CRITICAL, f"Geofence breached ({why}): holding".encode()))
+        self._breached = why is not None
 
     def step(self, dt_s: float) -> None:
         """Lock-step: advance the clock by `dt_s`, then `update()`. Needs a `LockStepClock`."""
@@ -278,6 +336,7 @@ class MavlinkVehicle:
                 messages=dict(self._messages),
                 handler_errors=self._handler_errors,
                 foreign_commands=self._commanders.refused,
+                fence_breaches=self._fence_breaches,
             )
 
     def snapshot(self) -> VehicleSnapshot:
@@ -337,6 +396,8 @@ class MavlinkVehicle:
                 self._send(self._param_value(index))
         elif kind == "PARAM_SET":
             self._param_set(msg)
+        elif self.fence_service.handle(msg):
+            pass
         elif kind == "TIMESYNC" and msg.tc1 == 0:
             self._send(self._mav.timesync_encode(int(link_now * 1e9), msg.ts1))
 
@@ -380,15 +441,22 @@ class MavlinkVehicle:
         if command == mavlink.MAV_CMD_COMPONENT_ARM_DISARM:
             force = _int(p[1]) == _FORCE_MAGIC
             arm = _int(p[0])
-            result = (m.arm(force) if arm == 1 else m.disarm(force) if arm == 0
-                      else CommandResult.DENIED)
+            fence = self.fence_service.fence
+            if arm == 1 and not force and not m.armed and fence.breach(
+                    float(m.position[0]), float(m.position[1])) is not None:
+                result = CommandResult.DENIED  # PX4's pre-arm check: outside the geofence
+                self._send(self._mav.statustext_encode(
+                    mavlink.MAV_SEVERITY_CRITICAL, b"Arming denied: geofence breached"))
+            else:
+                result = (m.arm(force) if arm == 1 else m.disarm(force) if arm == 0
+                          else CommandResult.DENIED)
         elif command == mavlink.MAV_CMD_DO_SET_MODE:
             base, main, sub = _int(p[0]), _int(p[1]), _int(p[2])
             mode = Mode.from_px4(main, sub or 0) if main is not None else None
             custom = base is not None and base & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
             result = m.set_mode(mode, link_now) if mode and custom else CommandResult.DENIED
         elif command == mavlink.MAV_CMD_NAV_TAKEOFF:
-            ground_amsl = self.origin.alt_m - m.ground_down_m
+            ground_amsl = self.origin.altitude_m - m.ground_down_m
             result = m.takeoff(p[6] - ground_amsl if math.isfinite(p[6]) else None)
         elif command == mavlink.MAV_CMD_NAV_LAND:
             result = m.land()
@@ -406,6 +474,8 @@ class MavlinkVehicle:
             msg_id = _int(p[0])
             sender = self._senders.get(msg_id) if msg_id is not None else None
             result = CommandResult.ACCEPTED if sender else CommandResult.UNSUPPORTED
+            if not self.publish_origin and msg_id == mavlink.MAVLINK_MSG_ID_GPS_GLOBAL_ORIGIN:
+                result = CommandResult.FAILED  # as PX4 before its EKF has a global origin
             follow_up = sender() if sender else None
         elif command == mavlink.MAV_CMD_REQUEST_AUTOPILOT_CAPABILITIES:
             result, follow_up = CommandResult.ACCEPTED, self._autopilot_version()
@@ -422,9 +492,10 @@ class MavlinkVehicle:
     def _reposition_target(self, lat: float, lon: float, alt: float) -> tuple[float, float, float]:
         north, east, down = (float(v) for v in self.model.position)
         if math.isfinite(lat) and math.isfinite(lon):
-            north, east, _ = geodetic_to_ned(GeoPoint(lat, lon, self.origin.alt_m), self.origin)
+            north, east, _ = geodetic_to_ned(GeoPoint(lat, lon, self.origin.altitude_m),
+                                             self.origin)
         if math.isfinite(alt):
-            down = self.origin.alt_m - alt
+            down = self.origin.altitude_m - alt
         return (north, east, down)
 
     def _set_interval(self, msg_id: float, interval_us: float, link_now: float) -> CommandResult:
@@ -525,18 +596,18 @@ class MavlinkVehicle:
 
     def _geodetic(self) -> GeoPoint:
         n, e, d = self.model.position
-        return ned_to_geodetic(float(n), float(e), float(d), self.origin)
+        return ned_to_geodetic((float(n), float(e), float(d)), self.origin)
 
     def _heading_cdeg(self) -> int:
         return round(math.degrees(self.model.yaw_rad) * 100.0) % 36000
 
     def _global_position(self) -> mavlink.MAVLink_message:
         geo = self._geodetic()
-        home_alt = self.origin.alt_m - float(self.model.home_ned_m[2])
+        home_alt = self.origin.altitude_m - float(self.model.home_ned_m[2])
         vn, ve, vd = (round(v * 100.0) for v in self.model.velocity)
         return self._mav.global_position_int_encode(
-            self._boot_ms(), round(geo.lat_deg * 1e7), round(geo.lon_deg * 1e7),
-            round(geo.alt_m * 1000.0), round((geo.alt_m - home_alt) * 1000.0),
+            self._boot_ms(), round(geo.latitude_deg * 1e7), round(geo.longitude_deg * 1e7),
+            round(geo.altitude_m * 1000.0), round((geo.altitude_m - home_alt) * 1000.0),
             vn, ve, vd, self._heading_cdeg(),
         )
 
@@ -546,7 +617,7 @@ class MavlinkVehicle:
         cog = round(math.degrees(math.atan2(ve, vn)) * 100.0) % 36000
         return self._mav.gps_raw_int_encode(
             int(self.model.sim_s * 1e6), mavlink.GPS_FIX_TYPE_3D_FIX,
-            round(geo.lat_deg * 1e7), round(geo.lon_deg * 1e7), round(geo.alt_m * 1000.0),
+            *_e7_mm(geo),
             70, 100, round(math.hypot(vn, ve) * 100.0), cog, 12,
         )
 
@@ -563,11 +634,15 @@ class MavlinkVehicle:
 
     def _home_position(self) -> mavlink.MAVLink_message:
         n, e, d = (float(v) for v in self.model.home_ned_m)
-        geo = ned_to_geodetic(n, e, d, self.origin)
+        geo = ned_to_geodetic((n, e, d), self.origin)
         return self._mav.home_position_encode(
-            round(geo.lat_deg * 1e7), round(geo.lon_deg * 1e7), round(geo.alt_m * 1000.0),
+            *_e7_mm(geo),
             n, e, d, [1.0, 0.0, 0.0, 0.0], 0.0, 0.0, 0.0, int(self.model.sim_s * 1e6),
         )
+
+    def _gps_global_origin(self) -> mavlink.MAVLink_message:
+        return self._mav.gps_global_origin_encode(*_e7_mm(self.origin),
+                                                  int(self.model.sim_s * 1e6))
 
     def _autopilot_version(self) -> mavlink.MAVLink_message:
         uid = 0x534B45494E000000 | self.system_id  # "SKEIN" + system id
