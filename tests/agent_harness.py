@@ -26,7 +26,7 @@ from comms.config import free_local_port, loopback_settings
 from comms.messages import AssignedWaypoint, Assignment, Command, Message
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
-from replay.sim.fleet import RunningVehicles, start_vehicles, vehicle_specs
+from replay.sim.fleet import RunningVehicles, VehicleSpec, start_vehicles, vehicle_specs
 from replay.sim.mavlink_vehicle import MavlinkVehicle
 
 SWARM = "agenttest"
@@ -216,9 +216,12 @@ async def eventually(check: Callable[[], bool], timeout_s: float, what: str,
 
 @contextlib.asynccontextmanager
 async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = False,
-                 uav_id: str = "uav1", **config: Any) -> AsyncIterator[Flight]:
-    """Start a vehicle (optionally behind a relay), a leader session and the agent;
-    wait until the agent holds in offboard; stop everything on exit."""
+                 uav_id: str = "uav1",
+                 vehicle: Callable[[VehicleSpec], VehicleSpec] | None = None,
+                 wait_holding: bool = True, **config: Any) -> AsyncIterator[Flight]:
+    """Start a vehicle (optionally behind a relay; `vehicle` may change its spec), a leader
+    session and the agent; wait until the agent holds in offboard (unless not
+    `wait_holding`); stop everything on exit."""
     scenario_path = write_scenario(directory)
     scenario = load_scenario(scenario_path)
     mavsdk_port = free_udp_port()
@@ -227,6 +230,8 @@ async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = Fals
     index = scenario.vehicle_index(uav_id)
     spec = vehicle_specs(scenario, vehicle_port, ALTITUDE_2D_M)[index]
     spec = replace(spec, port=vehicle_port)
+    if vehicle is not None:
+        spec = vehicle(spec)
     hub = free_local_port()
     cfg = AgentConfig(uav_id=uav_id, scenario=scenario_path,
                       mavlink_url=f"udpin://127.0.0.1:{mavsdk_port}",
@@ -244,7 +249,8 @@ async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = Fals
         leader.subscribe(leader.keys.all_of_uav(uav_id), keep)
         result.start_agent()
         try:
-            await result.wait_holding()
+            if wait_holding:
+                await result.wait_holding()
             yield result
         finally:
             await result.stop_agent()

@@ -31,6 +31,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--home", action="append", default=[], metavar="UAV=LAT,LON,ALT",
                    help="UAV's home and EKF origin [deg, deg, m AMSL] instead of the ground "
                         "below its scenario start (repeatable)")
+    p.add_argument("--origin", action="append", default=[], metavar="UAV=LAT,LON,ALT",
+                   help="UAV's EKF origin away from its home (an EKF started elsewhere): its "
+                        "local position at start is then its home seen from there "
+                        "(repeatable)")
     p.add_argument("--no-global-origin", action="append", default=[], metavar="UAV",
                    help="UAV publishes no GPS_GLOBAL_ORIGIN (a vehicle whose EKF has none; "
                         "repeatable)")
@@ -41,20 +45,20 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "are refused, counted and reported in a STATUSTEXT")
 
 
-def parse_home(text: str) -> tuple[str, GeoPoint]:
-    """``UAV=LAT,LON,ALT`` as (uav, point); ScenarioError naming ``--home`` if malformed."""
+def parse_home(text: str, flag: str = "--home") -> tuple[str, GeoPoint]:
+    """``UAV=LAT,LON,ALT`` as (uav, point); ScenarioError naming `flag` if malformed."""
     from planner.fields import ScenarioError
     from planner.geo import GeoError
 
     uav, sep, rest = text.partition("=")
     parts = rest.split(",")
     if not sep or not uav or len(parts) != 3:
-        raise ScenarioError("--home", f"must be UAV=LAT,LON,ALT, got {text!r}")
+        raise ScenarioError(flag, f"must be UAV=LAT,LON,ALT, got {text!r}")
     try:
         return uav, GeoPoint(*(float(x) for x in parts))
     except ValueError as exc:  # float() or GeoError
         why = str(exc) if isinstance(exc, GeoError) else f"must be numbers, got {rest!r}"
-        raise ScenarioError(f"--home {uav}", why) from None
+        raise ScenarioError(f"{flag} {uav}", why) from None
 
 
 def run(args: argparse.Namespace) -> int:
@@ -70,12 +74,14 @@ def run(args: argparse.Namespace) -> int:
         raise ScenarioError("--commanders", f"system ids must be in 1..255, got "
                                             f"{args.commanders}")
     homes = dict(parse_home(h) for h in args.home)
+    origins = dict(parse_home(o, "--origin") for o in args.origin)
     try:
         built = vehicle_specs(scenario, args.base_port, args.altitude_2d,
-                              shared_origin=args.shared_origin, homes=homes,
+                              shared_origin=args.shared_origin, homes=homes, origins=origins,
                               without_origin=args.no_global_origin)
     except SimSpecError as exc:
-        raise ScenarioError("--home" if args.home else "vehicles", str(exc)) from None
+        flag = "--home" if args.home else "--origin" if args.origin else "--no-global-origin"
+        raise ScenarioError(flag, str(exc)) from None
     specs = [replace(s, commanders=tuple(args.commanders)) for s in built]
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)

@@ -46,6 +46,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--shared-origin); default: each at its own home, as PX4's")
     p.add_argument("--home", action="append", default=[], metavar="UAV=LAT,LON,ALT",
                    help="a simulated UAV's home and EKF origin (skein sim --home; repeatable)")
+    p.add_argument("--origin", action="append", default=[], metavar="UAV=LAT,LON,ALT",
+                   help="a simulated UAV's EKF origin away from its home (skein sim --origin; "
+                        "repeatable)")
 
 
 class LogTail:
@@ -121,7 +124,8 @@ def run(args: argparse.Namespace) -> int:
             swarm=args.swarm, land=args.land, fleet_timeout_s=args.fleet_timeout,
             record=not args.no_record,
             sim_args=(*(["--shared-origin"] if args.shared_origin else []),
-                      *(x for h in args.home for x in ("--home", h))))
+                      *(x for h in args.home for x in ("--home", h)),
+                      *(x for o in args.origin for x in ("--origin", o))))
     except SwarmError as exc:
         raise ScenarioError("options", str(exc)) from None
 

@@ -28,7 +28,7 @@ from types import MappingProxyType
 from typing import TYPE_CHECKING
 
 from planner.frames import enu_to_ned
-from planner.geo import enu_to_geodetic, geodetic_to_enu
+from planner.geo import enu_to_geodetic, geodetic_to_enu, geodetic_to_ned
 from replay.sim.autopilot import PointMassAutopilot, VehicleLimits
 from replay.sim.clock import Clock, RealTimeClock
 from replay.sim.commanders import DEFAULT_COMMANDERS
@@ -269,22 +269,27 @@ def vehicle_specs(
     *,
     shared_origin: bool = False,
     homes: Mapping[str, GeoPoint] | None = None,
+    origins: Mapping[str, GeoPoint] | None = None,
     without_origin: Iterable[str] = (),
 ) -> list[VehicleSpec]:
     """One :class:`VehicleSpec` per UAV, standing on the ground below its start.
 
     By default each has its EKF origin at its home: ``homes[uav]`` if given (it then stands
     there, wherever its scenario start is), else the ground below its scenario start. With
-    ``shared_origin`` all share the scenario's origin (``homes`` is then refused). UAVs in
-    ``without_origin`` publish no global origin.
+    ``shared_origin`` all share the scenario's origin (``homes`` is then refused).
+    ``origins[uav]`` puts its EKF origin there instead, away from its home (an EKF that
+    started elsewhere): it still stands at its home, which its local position then shows.
+    UAVs in ``without_origin`` publish no global origin.
     """
     homes = dict(homes or {})
-    unknown = set(homes) | set(without_origin)
+    origins = dict(origins or {})
+    unknown = set(homes) | set(origins) | set(without_origin)
     unknown -= {v.id for v in scenario.vehicles}
     if unknown:
         raise SimSpecError(f"no UAV {sorted(unknown)[0]!r} in the scenario")
-    if shared_origin and homes:
-        raise SimSpecError("a home per vehicle needs per-vehicle origins (not --shared-origin)")
+    if shared_origin and (homes or origins):
+        raise SimSpecError("a home or origin per vehicle needs per-vehicle origins "
+                           "(not --shared-origin)")
     origin = scenario_origin(scenario)
     withheld = set(without_origin)
     specs = []
@@ -307,6 +312,10 @@ def vehicle_specs(
                 if t is not None and t.contains_xy(hx, hy):
                     ground = t.height_at(hx, hy)
                     takeoff = altitude_2d if scenario.dim == 2 else max(1.0, v.start[2] - ground)
+            ekf = origins.get(v.id)
+            if ekf is not None:  # it stands at its home, seen from an origin elsewhere
+                north, east, down = geodetic_to_ned(home, ekf)
+                home = ekf
         specs.append(VehicleSpec(v.id, base_port + i, (float(north), float(east), float(down)),
                                  v.v_max, v.a_max, system_id=1 + i,
                                  params={"MIS_TAKEOFF_ALT": float(takeoff)}, origin=home,
