@@ -49,6 +49,8 @@ class FrameMap:
     @property
     def offset_enu_m(self) -> Vector3:
         """Where the vehicle's EKF origin lies in the scenario frame [m]."""
+        if self.shared:
+            return (0.0, 0.0, 0.0)
         return origin_offset_enu(self.vehicle_origin, self.scenario_origin)
 
     def position_to_scenario(self, ned_m: Sequence[float]) -> Vector3:

@@ -65,6 +65,7 @@ def test_frame_map_through_the_two_origins() -> None:
 def test_one_shared_origin_is_the_plain_swap_bit_for_bit() -> None:
     fm = FrameMap(ORIGIN, ORIGIN)
     assert fm.shared
+    assert fm.offset_enu_m == (0.0, 0.0, 0.0)
     assert fm.position_to_scenario((1.25, -3.5, -2.0)) == (-3.5, 1.25, 2.0)
     assert fm.position_to_local((-3.5, 1.25)) == (1.25, -3.5, 0.0)
     assert scenario_origin(None) == DEFAULT_ORIGIN and scenario_origin(ORIGIN) == ORIGIN
