@@ -14,8 +14,9 @@ d apart: 500 m → 7.8e-5 rad, 8 cm at 1 km; the map uses the exact form). Veloc
 headings are only swapped between NED and ENU (`planner.frames`), not rotated by that
 angle: a speed of 10 m/s is off by less than 1 mm/s for origins 500 m apart.
 
-When both origins are the same point the map is exactly `planner.frames`' swap, so flights
-with one shared origin (recordings made before per-vehicle origins) are unchanged bit for bit.
+When both origins are the same point (to MAVLink's resolution, 1e-7 deg) the map is exactly
+`planner.frames`' swap, so flights with one shared origin (recordings made before per-vehicle
+origins) are unchanged bit for bit.
 """
 
 from __future__ import annotations
@@ -33,6 +34,11 @@ from planner.geo import (
     scenario_to_local,
 )
 
+SAME_DEG = 1e-7
+"""Two origins closer than this in latitude and longitude [deg] are one (MAVLink's step)."""
+SAME_ALT_M = 0.01
+"""... and closer than this in altitude [m] (GPS_GLOBAL_ORIGIN: mm; MAVSDK: float32)."""
+
 
 @dataclass(frozen=True)
 class FrameMap:
@@ -43,8 +49,12 @@ class FrameMap:
 
     @property
     def shared(self) -> bool:
-        """The vehicle's local frame is the scenario's (one origin)."""
-        return self.vehicle_origin == self.scenario_origin
+        """The vehicle's local frame is the scenario's: one origin, to MAVLink's resolution
+        (GPS_GLOBAL_ORIGIN carries 1e-7 deg, under 1.2 cm, and millimetres)."""
+        v, s = self.vehicle_origin, self.scenario_origin
+        return (abs(v.latitude_deg - s.latitude_deg) <= SAME_DEG
+                and abs(v.longitude_deg - s.longitude_deg) <= SAME_DEG
+                and abs(v.altitude_m - s.altitude_m) <= SAME_ALT_M)
 
     @property
     def offset_enu_m(self) -> Vector3:

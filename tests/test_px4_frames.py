@@ -68,6 +68,12 @@ def test_one_shared_origin_is_the_plain_swap_bit_for_bit() -> None:
     assert fm.offset_enu_m == (0.0, 0.0, 0.0)
     assert fm.position_to_scenario((1.25, -3.5, -2.0)) == (-3.5, 1.25, 2.0)
     assert fm.position_to_local((-3.5, 1.25)) == (1.25, -3.5, 0.0)
+    # The origin as MAVLink carries it (1e-7 deg, mm) is the same origin.
+    sent = GeoPoint(round(ORIGIN.latitude_deg * 1e7) / 1e7 + 4e-8,
+                    round(ORIGIN.longitude_deg * 1e7) / 1e7, 488.0004)
+    assert FrameMap(sent, ORIGIN).shared
+    assert not FrameMap(GeoPoint(ORIGIN.latitude_deg + 3e-7, ORIGIN.longitude_deg, 488.0),
+                        ORIGIN).shared
     assert scenario_origin(None) == DEFAULT_ORIGIN and scenario_origin(ORIGIN) == ORIGIN
 
 

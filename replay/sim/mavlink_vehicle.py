@@ -34,8 +34,9 @@ counted in `VehicleStats.foreign_commands` and reported in a STATUSTEXT warning.
 Frames, as PX4's: the vehicle's local NED frame is tangent at its EKF origin `origin`
 (by default its home, where it stands at start: local position (0, 0, 0)); LOCAL_POSITION_NED
 is relative to it, GPS_GLOBAL_ORIGIN reports it (latitude / longitude [deg·1e7], altitude
-[mm AMSL], 1 Hz and on request; a vehicle built with ``publish_origin=False`` has none:
-no GPS_GLOBAL_ORIGIN, no GLOBAL_POSITION_INT, a request for it fails), GLOBAL_POSITION_INT
+[mm AMSL], 1 Hz as on PX4's onboard link, and on request; a vehicle built with
+``publish_origin=False`` has none: no GPS_GLOBAL_ORIGIN, no GLOBAL_POSITION_INT, a
+request for it fails), GLOBAL_POSITION_INT
 (lat / lon [deg·1e7], alt [mm AMSL], relative_alt [mm above home], vx/vy/vz [cm/s], hdg
 [cdeg], 10 Hz) and HOME_POSITION (lat / lon / alt as GLOBAL_POSITION_INT, x/y/z local [m],
 0.5 Hz, and on MAV_CMD_REQUEST_MESSAGE 242 or MAV_CMD_GET_HOME_POSITION) are computed from
