@@ -13,7 +13,7 @@ from pymavlink.dialects.v20 import common as mavlink
 
 from agent.frame_map import FrameMap, scenario_origin, start_error
 from agent.geofence import fence_areas, footprint
-from agent.vehicle import MavsdkVehicle, SpeedLimits
+from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError
 from comms.messages import AgentMode, AgentStatus
 from planner.geo import (
     DEFAULT_ORIGIN,
@@ -203,6 +203,10 @@ def test_origin_home_and_fence_over_mavsdk_and_a_breach_holds() -> None:
                 assert home.latitude_deg == pytest.approx(ORIGIN.latitude_deg, abs=1e-7)
                 assert home.absolute_altitude_m == pytest.approx(ORIGIN.altitude_m, abs=1e-3)
 
+                # Standing inside an exclusion zone: arming is denied, as PX4's pre-arm check.
+                await v.upload_fence([(False, _corners((-5.0, 5.0), (-5.0, 5.0)))])
+                with pytest.raises(VehicleError, match="arm failed"):
+                    await v.arm()
                 await v.upload_fence([(True, keep_in), (False, keep_out)])
                 items = sim.fence_service.fence.items
                 assert [i.command for i in items] == [POLYGON_IN] * 4 + [POLYGON_OUT] * 4
@@ -278,3 +282,22 @@ def test_an_agent_50_m_from_its_start_refuses_to_arm(tmp_path, caplog) -> None:
 @pytest.mark.integration
 def test_an_agent_without_global_origin_refuses(tmp_path, caplog) -> None:
     _refusal(tmp_path, caplog, lambda s: replace(s, publish_origin=False), "no global origin")
+
+
+# ---- the command line -----------------------------------------------------------------
+
+
+@pytest.mark.parametrize(("flag", "value", "expected"), [
+    ("--home", "uav1=95,8.5,400", "--home uav1: latitude must be in [-90, 90], got 95"),
+    ("--home", "uav1=47.4,8.5", "--home: must be UAV=LAT,LON,ALT, got 'uav1=47.4,8.5'"),
+    ("--origin", "uav1=a,b,c", "--origin uav1: must be numbers, got 'a,b,c'"),
+    ("--home", "uav9=47.4,8.5,400", "no UAV 'uav9' in the scenario"),
+])
+def test_bad_origin_flags_are_one_line_exit_2(tmp_path, capsys, flag: str, value: str,
+                                             expected: str) -> None:
+    from agent.cli.main import main
+
+    scenario = write_scenario(tmp_path)
+    assert main(["sim", str(scenario), "--base-port", "20000", flag, value]) == 2
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and expected in err, err
