@@ -4,7 +4,10 @@ One process per UAV, one task group per agent (structured concurrency: every
 task lives exactly as long as the agent, the first failure cancels the rest):
 
 - control (``setpoint_rate_hz``, ≥ 10 Hz): the only task that commands the
-  vehicle. Brings it up (arm, take off, offboard), then at every tick: watches
+  vehicle. Brings it up (reads its global origin and maps its local frame to the
+  scenario's, :mod:`agent.frame_map`; checks it stands at its start; uploads its
+  fence, :mod:`agent.geofence`; arm, take off, offboard; or refuses to, staying idle
+  with why in its log and status), then at every tick: watches
   the MAVLink link and the flight mode, detects waypoint visits and unknown
   obstacles within the sensor range, and sends the velocity setpoint: the latest
   plan's velocity at that instant (:mod:`agent.setpoint_stream`), or zero when
