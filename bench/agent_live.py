@@ -180,7 +180,8 @@ def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
     parser.add_argument("--scenario", default=str(REPO / "examples" / "paper-2d.yaml"))
     parser.add_argument("--time-scale", type=float, default=1.0)
-    parser.add_argument("--altitude-2d", type=float, default=10.0)
+    parser.add_argument("--altitude-2d", type=float, default=None,
+                        help="2D take-off altitude [m] (default: the scenario's cruise_altitude_m)")
     parser.add_argument("--timeout", type=float, default=300.0, help="wall seconds")
     parser.add_argument("--offline", action="store_true",
                         help="also fly the offline mission and compare mission times")
