@@ -538,8 +538,8 @@ class UavAgent:
 
     def _publish_state(self) -> None:
         vehicle = self.vehicle
-        if vehicle is None:
-            return
+        if vehicle is None or vehicle.frame_map is None:
+            return  # before the frames are aligned a position is the vehicle's local one
         state = self.core.state_message(vehicle.telemetry, time.time_ns())
         if state is None:
             return

@@ -8,6 +8,7 @@ import logging
 import math
 from dataclasses import replace
 
+import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
@@ -301,3 +302,21 @@ def test_bad_origin_flags_are_one_line_exit_2(tmp_path, capsys, flag: str, value
     assert main(["sim", str(scenario), "--base-port", "20000", flag, value]) == 2
     err = capsys.readouterr().err.strip()
     assert len(err.splitlines()) == 1 and expected in err, err
+
+
+def test_no_state_goes_out_before_the_frames_are_aligned(tmp_path) -> None:
+    """uav2 starts at (0, 40) with its EKF origin at its home, so its local position there
+    is (0, 0): every state it publishes or records is in the scenario frame, from the
+    first one on (none is sent while its frame is still the local one)."""
+
+    async def body() -> None:
+        async with flight(tmp_path, uav_id="uav2") as f:
+            await asyncio.sleep(0.5)
+            states = [m for _, m in f.received.get("state", [])]
+            assert states, "no state heard"
+            start = np.array(f.scenario.vehicles[1].start)
+            far = [s.position_enu_m for s in states
+                   if np.linalg.norm(np.array(s.position_enu_m[:2]) - start) > 2.0]
+            assert far == []
+
+    run(body)
