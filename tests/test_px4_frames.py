@@ -12,8 +12,10 @@ import numpy as np
 import pytest
 from pymavlink.dialects.v20 import common as mavlink
 
+from agent.agent_config import config_from_dict
 from agent.frame_map import FrameMap, scenario_origin, start_error
 from agent.geofence import fence_areas, footprint
+from agent.uav_agent import UavAgent
 from agent.vehicle import MavsdkVehicle, SpeedLimits, VehicleError
 from comms.messages import AgentMode, AgentStatus
 from planner.geo import (
@@ -320,3 +322,22 @@ def test_no_state_goes_out_before_the_frames_are_aligned(tmp_path) -> None:
             assert far == []
 
     run(body)
+
+
+def test_a_2d_take_off_climbs_to_the_scenario_cruise_altitude(tmp_path) -> None:
+    """`cruise_altitude_m` is the one 2D take-off altitude: the simulator's MIS_TAKEOFF_ALT
+    and the agent's take-off (unless its config sets `takeoff_altitude_m`)."""
+    text = write_scenario(tmp_path).read_text().replace("cruise_altitude_m: 3.0",
+                                                        "cruise_altitude_m: 7.5")
+    (tmp_path / "cruise.yaml").write_text(text)
+    scenario = load_scenario(tmp_path / "cruise.yaml")
+    assert scenario.cruise_altitude_m == 7.5
+    assert {s.params["MIS_TAKEOFF_ALT"] for s in vehicle_specs(scenario, 20000)} == {7.5}
+    assert {s.params["MIS_TAKEOFF_ALT"] for s in vehicle_specs(scenario, 20000, 2.0)} == {2.0}
+    base = {"uav_id": "uav1", "scenario": "cruise.yaml", "mavlink_url": "udpin://127.0.0.1:1",
+            "zenoh": {"mode": "peer"}, "swarm": "s"}
+    agent = UavAgent(config_from_dict(base, base_dir=tmp_path), scenario)
+    assert agent._takeoff_altitude_m() == 7.5
+    agent = UavAgent(config_from_dict({**base, "takeoff_altitude_m": 4.0}, base_dir=tmp_path),
+                     scenario)
+    assert agent._takeoff_altitude_m() == 4.0
