@@ -38,7 +38,7 @@ from planner.limits import (
     MAX_WAYPOINTS,
 )
 
-__all__ = ["parse_json", "parse_yaml", "read_document"]
+__all__ = ["parse_json", "parse_yaml", "read_document", "read_text"]
 
 _BaseLoader: Any = getattr(yaml, "CSafeLoader", yaml.SafeLoader)
 
@@ -237,21 +237,27 @@ def read_document(path: str | Path, error: type[ScenarioError] = ScenarioError) 
         raise error(exc.path, exc.problem) from None
 
 
-def _read_document(p: Path) -> Any:
+def read_text(p: Path, max_bytes: int) -> str:
+    """A regular file's UTF-8 text, read no further than ``max_bytes`` (one-line
+    :class:`ScenarioError` naming the file otherwise)."""
     try:
         with p.open("rb") as f:
             if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
                 raise ScenarioError(str(p), "not a regular file")
-            raw = f.read(MAX_FILE_BYTES + 1)
+            raw = f.read(max_bytes + 1)
     except FileNotFoundError:
         raise ScenarioError(str(p), "file not found") from None
     except OSError as exc:
         raise ScenarioError(str(p), f"cannot read: {exc.strerror}") from None
-    if len(raw) > MAX_FILE_BYTES:
-        raise ScenarioError(str(p), f"larger than {MAX_FILE_BYTES} bytes")
+    if len(raw) > max_bytes:
+        raise ScenarioError(str(p), f"larger than {max_bytes} bytes")
     try:
-        text = raw.decode("utf-8")
+        return raw.decode("utf-8")
     except UnicodeDecodeError as exc:
         raise ScenarioError(str(p), f"cannot read: not UTF-8 (byte {exc.start})") from None
+
+
+def _read_document(p: Path) -> Any:
+    text = read_text(p, MAX_FILE_BYTES)
     parse = parse_json if p.suffix.lower() == ".json" else parse_yaml
     return parse(text, str(p))

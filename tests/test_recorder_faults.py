@@ -139,8 +139,11 @@ def tiny_tmpfs(tmp_path: Path, size_kib: int) -> Iterator[Path]:
     proc = subprocess.run(["mount", "-t", "tmpfs", "-o", f"size={size_kib}k", "tmpfs",
                            str(mount)], capture_output=True, text=True)
     if proc.returncode != 0:
-        pytest.skip(f"cannot mount a tmpfs to fill (needs root or CAP_SYS_ADMIN): "
-                    f"{proc.stderr.strip()}")
+        # A real full disk needs a filesystem the test may fill: mounting a tmpfs needs
+        # root or CAP_SYS_ADMIN (CI runs as root, so CI runs these). Without it the
+        # recorder's ENOSPC path is still exercised by test_dev_full_write_errors_never_raise.
+        pytest.skip(f"a full disk is made by mounting a small tmpfs, which needs root or "
+                    f"CAP_SYS_ADMIN: {proc.stderr.strip()}")
     try:
         yield mount
     finally:
@@ -217,7 +220,9 @@ def test_a_disk_that_stays_full_drops_at_the_cap_and_close_does_not_raise(
 def test_dev_full_write_errors_never_raise(tmp_path: Path) -> None:
     """/dev/full fails every write with ENOSPC: a symlink makes it the recording."""
     if not os.path.exists("/dev/full"):
-        pytest.skip("no /dev/full on this system")
+        # /dev/full is Linux's always-full device (every write fails with ENOSPC); elsewhere
+        # the full-disk path is exercised by the tmpfs tests above.
+        pytest.skip("needs Linux's /dev/full (an always-full device); not on this system")
     link = tmp_path / "full.mcap"
     link.symlink_to("/dev/full")
     rec = Recorder(link, if_exists=IfExists.OVERWRITE, chunk_size=500, flush_interval_s=None,

@@ -3,8 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import os
-import stat
 from pathlib import Path
 
 HELP = ("turn a QGroundControl mission (.plan) and a fleet file (a partial scenario) into a "
@@ -25,24 +23,10 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
 
 def read_plan_text(path: Path) -> str:
     """The plan file's text, within the size cap (one-line errors)."""
-    from planner.fields import ScenarioError
     from planner.qgc import MAX_PLAN_BYTES
+    from planner.scenario_text import read_text
 
-    try:
-        with path.open("rb") as f:
-            if not stat.S_ISREG(os.fstat(f.fileno()).st_mode):
-                raise ScenarioError(str(path), "not a regular file")
-            raw = f.read(MAX_PLAN_BYTES + 1)
-    except FileNotFoundError:
-        raise ScenarioError(str(path), "file not found") from None
-    except OSError as exc:
-        raise ScenarioError(str(path), f"cannot read: {exc.strerror}") from None
-    if len(raw) > MAX_PLAN_BYTES:
-        raise ScenarioError(str(path), f"larger than {MAX_PLAN_BYTES} bytes")
-    try:
-        return raw.decode("utf-8")
-    except UnicodeDecodeError:
-        raise ScenarioError(str(path), "not UTF-8 text") from None
+    return read_text(path, MAX_PLAN_BYTES)
 
 
 def run(args: argparse.Namespace) -> int:
