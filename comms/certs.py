@@ -31,6 +31,8 @@ from cryptography.x509.oid import ExtendedKeyUsageOID, NameOID
 from comms.keys import validate_id
 
 ROUTER_CN = "router"
+OPERATOR_CN = "operator"
+"""The operator's certificate name (`skein ctl`): it may write the operator's commands only."""
 DEFAULT_DAYS = 365
 DEFAULT_HOSTS = ("localhost", "127.0.0.1")
 
@@ -164,16 +166,20 @@ class SwarmCerts:
 
 
 def write_swarm_certs(directory: Path, swarm: str, uav_ids: Iterable[str], *,
-                      leader_id: str = "leader", router_hosts: Sequence[str] = DEFAULT_HOSTS,
+                      leader_id: str = "leader", operator_id: str = OPERATOR_CN,
+                      router_hosts: Sequence[str] = DEFAULT_HOSTS,
                       hosts: Sequence[str] = DEFAULT_HOSTS, days: int = DEFAULT_DAYS,
                       overwrite: bool = False) -> SwarmCerts:
     """A CA (`ca.pem`, its key `ca.key`) and `<name>.pem` / `<name>.key` for every UAV,
-    the leader and the router, in `directory`. Refuses to overwrite unless asked."""
+    the leader, the operator (`skein ctl`) and the router, in `directory`. Refuses to
+    overwrite unless asked."""
     uavs = [validate_id(u, "uav id") for u in uav_ids]
     leader_id = validate_id(leader_id, "leader id")
-    names = (*uavs, leader_id, ROUTER_CN)
+    operator_id = validate_id(operator_id, "operator id")
+    names = (*uavs, leader_id, operator_id, ROUTER_CN)
     if len(set(names)) != len(names):
-        raise CertError(f"names must be distinct (UAVs, leader, {ROUTER_CN!r}): {names}")
+        raise CertError(f"names must be distinct (UAVs, leader, operator, {ROUTER_CN!r}): "
+                        f"{names}")
     directory.mkdir(parents=True, exist_ok=True)
     targets = [directory / "ca.pem", directory / "ca.key"]
     targets += [directory / f"{n}.{ext}" for n in names for ext in ("pem", "key")]
@@ -192,12 +198,13 @@ def write_swarm_certs(directory: Path, swarm: str, uav_ids: Iterable[str], *,
 
 
 def write_swarm_configs(certs: SwarmCerts, swarm: str, uav_ids: Sequence[str], *,
-                        leader_id: str = "leader", connect: Sequence[str],
+                        leader_id: str = "leader", operator_id: str = OPERATOR_CN,
+                        connect: Sequence[str],
                         listen: Sequence[str], install_dir: Path | None = None,
                         lease_ms: int = 3000) -> list[Path]:
     """zenoh configs next to the certificates: `zenoh-router.json5` (mTLS and the
-    swarm's access control, comms.acl) and `zenoh-<name>.json5` for every UAV and the
-    leader (clients of the routers at `connect`). Paths in them point at
+    swarm's access control, comms.acl) and `zenoh-<name>.json5` for every UAV, the
+    leader and the operator (clients of the routers at `connect`). Paths in them point at
     `install_dir` (default: where the certificates are)."""
     import json
 
@@ -207,7 +214,7 @@ def write_swarm_configs(certs: SwarmCerts, swarm: str, uav_ids: Sequence[str], *
     where = install_dir if install_dir is not None else certs.directory.resolve()
     ca = where / "ca.pem"
     written: list[Path] = []
-    for name in (*uav_ids, leader_id):
+    for name in (*uav_ids, leader_id, operator_id):
         settings = mtls_settings(ca, where / f"{name}.pem", where / f"{name}.key",
                                  connect=list(connect), lease_ms=lease_ms)
         path = certs.directory / f"zenoh-{name}.json5"
@@ -216,7 +223,8 @@ def write_swarm_configs(certs: SwarmCerts, swarm: str, uav_ids: Sequence[str], *
     router = merge_settings(
         mtls_settings(ca, where / f"{ROUTER_CN}.pem", where / f"{ROUTER_CN}.key",
                       mode="router", listen=list(listen), lease_ms=lease_ms),
-        {"access_control": swarm_access_control(swarm, uav_ids, leader_cn=leader_id)})
+        {"access_control": swarm_access_control(swarm, uav_ids, leader_cn=leader_id,
+                                                operator_cn=operator_id)})
     path = certs.directory / "zenoh-router.json5"
     path.write_text(json.dumps(router, indent=1) + "\n")
     written.append(path)
@@ -225,6 +233,7 @@ def write_swarm_configs(certs: SwarmCerts, swarm: str, uav_ids: Sequence[str], *
 
 __all__ = [
     "DEFAULT_HOSTS",
+    "OPERATOR_CN",
     "ROUTER_CN",
     "CertError",
     "Issued",

@@ -11,6 +11,9 @@ Every key lives under `skein/<swarm>/`:
 | `skein/<swarm>/uav/<uav_id>/obstacle`    | ObstacleDiscovered | agent        |
 | `skein/<swarm>/leader/assignment/<uav_id>` | Assignment       | leader       |
 | `skein/<swarm>/leader/obstacles`         | ObstacleDiscovered | leader       |
+| `skein/<swarm>/leader/order/<uav_id>`    | FlightOrder        | leader       |
+| `skein/<swarm>/leader/ack`               | CommandAck         | leader       |
+| `skein/<swarm>/operator/command`         | OperatorCommand    | operator (`skein ctl`) |
 | `skein/<swarm>/alive/uav/<uav_id>`       | liveliness token   | agent        |
 | `skein/<swarm>/alive/leader`             | liveliness token   | leader       |
 
@@ -28,8 +31,11 @@ from comms.fields import ID_PATTERN, is_valid_id
 from comms.messages import (
     AgentStatus,
     Assignment,
+    CommandAck,
+    FlightOrder,
     Message,
     ObstacleDiscovered,
+    OperatorCommand,
     PlannedHorizon,
     UavState,
     WaypointVisited,
@@ -52,6 +58,9 @@ class KeyKind(Enum):
     UAV_OBSTACLE = (ObstacleDiscovered, "obstacle")
     ASSIGNMENT = (Assignment, "assignment")
     OBSTACLE_MAP = (ObstacleDiscovered, "obstacles")
+    FLIGHT_ORDER = (FlightOrder, "order")
+    COMMAND_ACK = (CommandAck, "ack")
+    OPERATOR_COMMAND = (OperatorCommand, "command")
     ALIVE_UAV = (None, "uav")
     ALIVE_LEADER = (None, "leader")
 
@@ -112,6 +121,12 @@ def parse_key(key: str) -> KeyInfo:
             return KeyInfo(swarm, KeyKind.ASSIGNMENT, rest[1])
         if rest == ["obstacles"]:
             return KeyInfo(swarm, KeyKind.OBSTACLE_MAP)
+        if len(rest) == 2 and rest[0] == "order" and is_valid_id(rest[1]):
+            return KeyInfo(swarm, KeyKind.FLIGHT_ORDER, rest[1])
+        if rest == ["ack"]:
+            return KeyInfo(swarm, KeyKind.COMMAND_ACK)
+    if group == "operator" and rest == ["command"]:
+        return KeyInfo(swarm, KeyKind.OPERATOR_COMMAND)
     if group == "alive":
         if len(rest) == 2 and rest[0] == "uav" and is_valid_id(rest[1]):
             return KeyInfo(swarm, KeyKind.ALIVE_UAV, rest[1])
@@ -162,6 +177,18 @@ class SwarmKeys:
     def obstacle_map(self) -> str:
         return f"{self.prefix}/leader/obstacles"
 
+    def flight_order(self, uav_id: str) -> str:
+        return f"{self.prefix}/leader/order/{validate_id(uav_id, 'uav id')}"
+
+    def all_flight_orders(self) -> str:
+        return f"{self.prefix}/leader/order/*"
+
+    def command_ack(self) -> str:
+        return f"{self.prefix}/leader/ack"
+
+    def operator_command(self) -> str:
+        return f"{self.prefix}/operator/command"
+
     def alive_uav(self, uav_id: str) -> str:
         return f"{self.prefix}/alive/uav/{validate_id(uav_id, 'uav id')}"
 
@@ -173,6 +200,12 @@ class SwarmKeys:
         (`obstacle_map()`) is the one key not chosen by default."""
         if isinstance(message, Assignment):
             return self.assignment(message.uav_id)
+        if isinstance(message, FlightOrder):
+            return self.flight_order(message.uav_id)
+        if isinstance(message, CommandAck):
+            return self.command_ack()
+        if isinstance(message, OperatorCommand):
+            return self.operator_command()
         kind = _DEFAULT_KIND.get(type(message))
         if kind is None:
             raise KeyExprError(f"no key for {type(message).__name__}")
@@ -206,9 +239,14 @@ class SwarmKeys:
 
 
 def sender_id(message: Message) -> str:
-    """The id that a message's key must carry: `reporter_id` for an obstacle, else `uav_id`."""
+    """The id that a message's key must carry: `reporter_id` for an obstacle, `leader_id`
+    for an ack, `operator_id` for an operator's command, else `uav_id`."""
     if isinstance(message, ObstacleDiscovered):
         return message.reporter_id
+    if isinstance(message, CommandAck):
+        return message.leader_id
+    if isinstance(message, OperatorCommand):
+        return message.operator_id
     return str(message.uav_id)  # type: ignore[attr-defined]
 
 

@@ -23,8 +23,11 @@ one swarm run one protocol version; a peer of another version has its messages d
 and counted as `bad_version` (never misread). Version 2 of UavState and Assignment adds
 `known_visits` (every visit the sender knows of, by visiting UAV), and version 2 of
 UavState and AgentStatus adds the mode `stalled`, version 3 of AgentStatus
-`rejected_by_reason`, `recording`, `recording_write_errors` and `foreign_commands`; the
-other types are at version 1.
+`rejected_by_reason`, `recording`, `recording_write_errors` and `foreign_commands`.
+Version 3 of UavState and version 4 of AgentStatus add the modes `ready`, `paused`,
+`operator` and `returning` (the operator's lifecycle), and UavState `order_seq`,
+`battery_remaining` and `flight_time_left_s`. The operator's messages (OperatorCommand,
+CommandAck, FlightOrder) and the other types are at version 1.
 """
 
 from __future__ import annotations
@@ -67,6 +70,8 @@ MAX_HALFSPACES = 256
 #: Longest time step of a plan and longest solve time that a status reports, seconds.
 MAX_DT_S = 60.0
 MAX_DURATION_S = 3600.0
+#: Longest flight time a battery estimate may report, seconds (a day).
+MAX_FLIGHT_TIME_S = 86400.0
 UNIT_NORMAL_TOLERANCE = 1e-6
 
 
@@ -81,8 +86,9 @@ class Command(StrEnum):
 class AgentMode(StrEnum):
     """What an agent (and its vehicle) is doing."""
 
-    STARTING = "starting"  # connecting to the autopilot and to zenoh
-    IDLE = "idle"  # ready, on the ground, no assignment flown yet
+    STARTING = "starting"  # connecting to the autopilot and to zenoh, aligning frames
+    READY = "ready"  # on the ground, aligned and checked: waiting for the operator's go
+    IDLE = "idle"  # on the ground and not flying: refused to (why in the detail), or landed
     TAKING_OFF = "taking_off"
     FLYING = "flying"  # following its assignment in offboard
     HOLDING = "holding"  # holding position (commanded, mission done, or nothing to fly)
@@ -90,6 +96,38 @@ class AgentMode(StrEnum):
     LANDED = "landed"
     FAILSAFE = "failsafe"  # lost the autopilot link or the autopilot left offboard
     STALLED = "stalled"  # holding in offboard with waypoints left: planning misses its budget
+    PAUSED = "paused"  # holding in offboard on the operator's pause, route kept
+    OPERATOR = "operator"  # the operator took over (a mode change the agent did not cause)
+    RETURNING = "returning"  # returning to launch (abort, or battery at its reserve)
+
+
+class ControlAction(StrEnum):
+    """What the operator commands (`skein ctl`), to the whole swarm or one UAV."""
+
+    GO = "go"  # start: arm, take off and fly (nothing arms without it)
+    PAUSE = "pause"  # hold where they are, routes kept
+    RESUME = "resume"  # fly on after a pause (and, for a UAV handed over, take it back)
+    ABORT = "abort"  # end the mission: land or return to launch (the scenario's on_abort)
+    RELEASE = "release"  # hand a UAV the operator took over back to its agent
+
+
+class FlightPhase(StrEnum):
+    """What the leader's standing order tells one agent to do (FlightOrder.phase)."""
+
+    WAIT = "wait"  # before the operator's go: stay on the ground, never arm
+    FLY = "fly"  # fly the assignment (arm and take off first if on the ground)
+    PAUSE = "pause"  # hold position, keep the route
+    LAND = "land"  # land where it is (abort)
+    RTL = "rtl"  # return to launch (abort, or its battery at the reserve)
+
+
+class AckResult(StrEnum):
+    """What the leader says of an operator's command (CommandAck.result)."""
+
+    ACCEPTED = "accepted"  # taken, relayed to the UAVs as orders
+    REFUSED = "refused"  # not taken (why in the detail)
+    APPLIED = "applied"  # every UAV it concerns reports the order in its state
+    TIMED_OUT = "timed_out"  # not every UAV reported it within the leader's wait
 
 
 class RecordingState(StrEnum):
@@ -247,7 +285,7 @@ class UavState(Message):
     visit it knows of, even those of UAVs gone since)."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.UavState"
-    SCHEMA_VERSION: ClassVar[int] = 2
+    SCHEMA_VERSION: ClassVar[int] = 3
 
     uav_id: str = field(metadata=meta(Str(), "UAV id"))
     stamp_ns: int = _stamp()
@@ -273,6 +311,25 @@ class UavState(Message):
     known_visits: tuple[UavVisits, ...] = _known_visits(
         "every visit its agent knows of in this mission, by visiting UAV: its own, those "
         "reported by the others (visit reports, their states) and those in its assignments"
+    )
+    order_seq: int = field(
+        default=0,
+        metadata=meta(Int(), "order_seq of the latest FlightOrder it applied; 0 before any"),
+    )
+    battery_remaining: float | None = field(
+        default=None,
+        metadata=meta(
+            Nullable(Float(minimum=0.0, maximum=1.0)),
+            "charge left, fraction of full (the autopilot's BATTERY_STATUS); null: unknown",
+        ),
+    )
+    flight_time_left_s: float | None = field(
+        default=None,
+        metadata=meta(
+            Nullable(Float(minimum=0.0, maximum=MAX_FLIGHT_TIME_S)),
+            "the agent's estimate of the flight time its battery has left, seconds; "
+            "null: unknown",
+        ),
     )
 
     def check_semantics(self) -> None:
@@ -500,7 +557,7 @@ class AgentStatus(Message):
     """An agent's health and counters, published at about 1 Hz."""
 
     SCHEMA_NAME: ClassVar[str] = "skein.AgentStatus"
-    SCHEMA_VERSION: ClassVar[int] = 3
+    SCHEMA_VERSION: ClassVar[int] = 4
 
     uav_id: str = field(metadata=meta(Str(), "UAV id"))
     stamp_ns: int = _stamp()
@@ -570,6 +627,85 @@ class AgentStatus(Message):
         unique([r.reason for r in self.rejected_by_reason], "rejected_by_reason", "reason")
 
 
+# --- the operator's lifecycle ------------------------------------------------------
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class OperatorCommand(Message):
+    """An operator's command (`skein ctl`) to the leader, which relays it as FlightOrders.
+    Only the operator's (and the leader's) certificate may write its key."""
+
+    SCHEMA_NAME: ClassVar[str] = "skein.OperatorCommand"
+
+    operator_id: str = field(metadata=meta(Str(), "who commands (the operator's id)"))
+    command_id: int = field(
+        metadata=meta(Int(), "the operator's number for it, increasing; the ack carries it")
+    )
+    action: ControlAction = field(metadata=meta(Choice(ControlAction), "what to do"))
+    uav_id: str | None = field(
+        default=None,
+        metadata=meta(Nullable(Str()), "the one UAV it is for; null: the whole swarm"),
+    )
+    stamp_ns: int = _stamp()
+
+    def check_semantics(self) -> None:
+        if self.action is ControlAction.RELEASE and self.uav_id is None:
+            raise SemanticError("semantic", "uav_id", "release needs the UAV to hand back")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class CommandAck(Message):
+    """The leader's answer to an OperatorCommand: accepted or refused at once, then
+    applied (or timed out) once the UAVs it concerns report its orders."""
+
+    SCHEMA_NAME: ClassVar[str] = "skein.CommandAck"
+
+    leader_id: str = field(metadata=meta(Str(), "id of the leader that answers"))
+    operator_id: str = field(metadata=meta(Str(), "operator of the command"))
+    command_id: int = field(metadata=meta(Int(), "the command's command_id"))
+    action: ControlAction = field(metadata=meta(Choice(ControlAction), "the command's action"))
+    uav_id: str | None = field(
+        default=None, metadata=meta(Nullable(Str()), "the command's UAV; null: the swarm")
+    )
+    result: AckResult = field(metadata=meta(Choice(AckResult), "what became of it"))
+    detail: str = field(
+        default="",
+        metadata=meta(Str(id_rule=False, max_length=256), "why, for a refusal; else empty"),
+    )
+    applied_uav_ids: tuple[str, ...] = field(
+        default=(),
+        metadata=meta(Array(Str(), max_items=MAX_VISITORS),
+                      "UAVs that report the command's order in their state so far"),
+    )
+    stamp_ns: int = _stamp()
+
+    def check_semantics(self) -> None:
+        unique(self.applied_uav_ids, "applied_uav_ids", "UAV id")
+
+
+@dataclass(frozen=True, kw_only=True, slots=True)
+class FlightOrder(Message):
+    """The leader's standing order to one agent: the lifecycle phase it must be in, re-sent
+    at 1 Hz like the assignment. An agent applies an order whose `order_seq` is above the
+    last it applied, from its leader only."""
+
+    SCHEMA_NAME: ClassVar[str] = "skein.FlightOrder"
+
+    leader_id: str = field(metadata=meta(Str(), "id of the leader that issued it"))
+    uav_id: str = field(metadata=meta(Str(), "UAV it is for"))
+    order_seq: int = field(
+        metadata=meta(Int(), "increases with every change of any UAV's order; a restarted "
+                             "leader continues above the highest it finds")
+    )
+    phase: FlightPhase = field(metadata=meta(Choice(FlightPhase), "what to do"))
+    release_seq: int = field(
+        default=0,
+        metadata=meta(Int(), "releases of this UAV by the operator so far: one above the "
+                             "count at a hand-over gives control back to the agent"),
+    )
+    stamp_ns: int = _stamp()
+
+
 #: Every top-level message type by schema name: the codec's and the recorder's registry.
 MESSAGE_TYPES: dict[str, type[Message]] = {
     cls.SCHEMA_NAME: cls
@@ -580,6 +716,9 @@ MESSAGE_TYPES: dict[str, type[Message]] = {
         WaypointVisited,
         ObstacleDiscovered,
         AgentStatus,
+        OperatorCommand,
+        CommandAck,
+        FlightOrder,
     )
 }
 
@@ -591,21 +730,28 @@ def message_type(schema_name: str) -> type[Message]:
 
 __all__ = [
     "INT64_MAX",
+    "MAX_FLIGHT_TIME_S",
     "MAX_VISITED",
     "MAX_VISITORS",
     "MAX_WAYPOINTS",
     "MESSAGE_TYPES",
+    "AckResult",
     "AgentMode",
     "AgentStatus",
     "AssignedWaypoint",
     "Assignment",
     "BoxGeometry",
     "Command",
+    "CommandAck",
+    "ControlAction",
+    "FlightOrder",
+    "FlightPhase",
     "Geometry",
     "HalfSpace",
     "HorizonPoint",
     "Message",
     "ObstacleDiscovered",
+    "OperatorCommand",
     "PlanStatus",
     "PlannedHorizon",
     "PolytopeGeometry",

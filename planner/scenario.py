@@ -15,6 +15,7 @@ import math
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field, replace
+from enum import StrEnum
 from pathlib import Path
 from typing import Any
 
@@ -46,8 +47,10 @@ from planner.settings import SettingError, check, setting, spec_of
 
 __all__ = [
     "DEFAULT_CRUISE_ALTITUDE_M",
+    "DEFAULT_RESERVE_S",
     "STEP_KEYS",
     "AssignmentSettings",
+    "OnAbort",
     "PlanningError",
     "PlanningSettings",
     "Scenario",
@@ -62,6 +65,17 @@ __all__ = [
 
 DEFAULT_CRUISE_ALTITUDE_M = 10.0
 """2D scenarios: the default ``cruise_altitude_m`` [m above each UAV's start]."""
+DEFAULT_RESERVE_S = 30.0
+"""The default ``reserve_s``: flight time [s] every UAV keeps in its battery for the way
+home; the leader sends a UAV home when its estimate falls to it."""
+MAX_RESERVE_S = 3600.0
+
+
+class OnAbort(StrEnum):
+    """What the operator's abort makes every UAV do (the scenario's ``on_abort``)."""
+
+    RTL = "rtl"  # return to launch (the autopilot's RTL: climb, fly home, land)
+    LAND = "land"  # land where it is
 
 
 @dataclass(frozen=True)
@@ -203,6 +217,11 @@ class Scenario:
     """2D: the altitude a UAV flies at, metres above its start (its take-off spot); the
     simulator's take-off and the agent's take-off both climb to it. 3D: unused (each
     start gives its altitude)."""
+    on_abort: OnAbort = OnAbort.RTL
+    """What the operator's abort makes every UAV do."""
+    reserve_s: float = DEFAULT_RESERVE_S
+    """Flight time [s] kept in every battery: the leader assigns no route a UAV cannot
+    finish with it left, and sends a UAV home (RTL) when its estimate falls to it."""
 
     def keep_in_walls(self) -> tuple[Polytope, ...]:
         """The outside of the shrunk keep-in as obstacles, for the visibility graphs only
@@ -310,6 +329,12 @@ def scenario_from_dict(
         cruise = top.get("cruise_altitude_m", as_float)
         limits.check_at_least(cruise, MIN_CRUISE_ALTITUDE_M, "cruise_altitude_m")
         limits.check_at_most(cruise, MAX_CRUISE_ALTITUDE_M, "cruise_altitude_m")
+    on_abort_text = top.get("on_abort", as_str, OnAbort.RTL.value)
+    if on_abort_text not in {a.value for a in OnAbort}:
+        raise ScenarioError("on_abort", f"must be one of {', '.join(a.value for a in OnAbort)}"
+                                        f", got {on_abort_text!r}")
+    reserve_s = non_negative(top.get("reserve_s", as_float, DEFAULT_RESERVE_S), "reserve_s")
+    limits.check_at_most(reserve_s, MAX_RESERVE_S, "reserve_s")
     terrain_raw = top.raw("terrain", None)
     top.done()
 
@@ -327,7 +352,7 @@ def scenario_from_dict(
         obstacles=obstacles, safety_margin=margin, min_separation=separation,
         sensor_range=sensor_range, planning=planning, assignment=assignment,
         weights=weights, terrain=terrain, source=source, origin=origin, keep_in=keep_in,
-        cruise_altitude_m=cruise,
+        cruise_altitude_m=cruise, on_abort=OnAbort(on_abort_text), reserve_s=reserve_s,
     )
     _check_free_points(scenario)
     _check_inside_keep_in(scenario)

@@ -199,7 +199,7 @@ def test_decoder_round_trip_on_the_senders_key(message: Message) -> None:
 def test_wire_form_is_flat_compact_json_with_envelope_first() -> None:
     payload = encode(state())
     text = payload.decode()
-    assert text.startswith('{"schema":"skein.UavState","version":2,"uav_id":"uav1",')
+    assert text.startswith('{"schema":"skein.UavState","version":3,"uav_id":"uav1",')
     assert ": " not in text and ", " not in text
     assert json.loads(text)["position_enu_m"] == [10.0, -4.5, 30.0]
 
@@ -545,7 +545,7 @@ def test_encode_refuses_non_messages() -> None:
 
 
 def test_integral_float_is_accepted_as_integer_like_json_schema_does() -> None:
-    message = decode_or_raise(raw(state_doc(stamp_ns=5.0, version=2.0)))
+    message = decode_or_raise(raw(state_doc(stamp_ns=5.0, version=3.0)))
     assert message.stamp_ns == 5 and type(message.stamp_ns) is int
 
 

@@ -59,7 +59,7 @@ def test_tls_examples_pass_their_settings_through() -> None:
 def test_the_acl_example_is_the_generators_output() -> None:
     example = config_from_file(EXAMPLES / "router-mtls-acl.json5")
     generated = config_from_mapping(
-        {"access_control": swarm_access_control("demo", ["uav1", "uav2"])}
+        {"access_control": swarm_access_control("demo", ["uav1", "uav2"], operator_cn="operator")}
     )
     assert json.loads(example.get_json("access_control")) == json.loads(
         generated.get_json("access_control")

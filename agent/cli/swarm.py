@@ -62,7 +62,7 @@ from agent.cli.swarm_report import (
     read_vehicle_figures,
 )
 from comms.acl import swarm_access_control
-from comms.certs import write_swarm_certs
+from comms.certs import OPERATOR_CN, write_swarm_certs
 from comms.config import free_local_port, loopback_settings, merge_settings, mtls_settings
 from comms.keys import KeyKind
 from comms.session import Received, SwarmSession
@@ -316,7 +316,7 @@ class LocalSwarm:
         certs = write_swarm_certs(self._tls_dir, self.options.swarm, self.uav_ids,
                                   days=2, overwrite=True)
         endpoint = f"tls/127.0.0.1:{self.hub_port}"
-        for name in (*self.uav_ids, "leader"):
+        for name in (*self.uav_ids, "leader", OPERATOR_CN):
             settings = mtls_settings(certs.ca, certs.certificate(name).resolve(),
                                      certs.key(name).resolve(), connect=[endpoint])
             settings["transport"]["link"]["tls"]["root_ca_certificate"] = \
@@ -325,10 +325,10 @@ class LocalSwarm:
         router = mtls_settings(certs.ca, certs.certificate("router"), certs.key("router"),
                                mode="router", listen=[endpoint])
         return merge_settings(router, {"access_control": swarm_access_control(
-            self.options.swarm, self.uav_ids)})
+            self.options.swarm, self.uav_ids, operator_cn=OPERATOR_CN)})
 
     def _zenoh_path(self, name: str) -> Path:
-        """The zenoh config file of child `name` (a UAV id or "leader")."""
+        """The zenoh config file of child `name` (a UAV id, "leader" or the operator)."""
         if not self.options.secure:
             return self._zenoh_file
         return self.out / "config" / f"zenoh-{name}.json5"
