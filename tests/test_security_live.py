@@ -203,7 +203,7 @@ def test_skein_certs_writes_a_ca_and_one_certificate_per_name(tmp_path: Path) ->
                            "192.0.2.10"], capture_output=True, text=True, timeout=60)
     assert proc.returncode == 0, proc.stderr
     names = sorted(p.stem for p in out.glob("*.pem"))
-    assert names == ["ca", "leader", "router", "uav1", "uav2", "uav3", "uav4"]
+    assert names == ["ca", "leader", "operator", "router", "uav1", "uav2", "uav3", "uav4"]
     again = subprocess.run([sys.executable, "-m", "agent.cli", "certs", str(out), "--uav", "x"],
                            capture_output=True, text=True, timeout=60)
     assert again.returncode == 2 and again.stderr.count("\n") == 1 and "exists" in again.stderr

@@ -1,4 +1,5 @@
-"""``skein certs``: a swarm CA and one mTLS certificate per UAV, the leader and the router."""
+"""``skein certs``: a swarm CA and one mTLS certificate per UAV, the leader, the operator
+(`skein ctl`) and the router."""
 
 from __future__ import annotations
 
@@ -6,7 +7,7 @@ import argparse
 from pathlib import Path
 
 HELP = ("make the swarm's certificates for mutual TLS: a CA, and one certificate (and key) "
-        "per UAV, the leader and the router, named by their ids")
+        "per UAV, the leader, the operator and the router, named by their ids")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
