@@ -136,6 +136,10 @@ class VehicleTelemetry:
     foreign_commands: commands the autopilot reported refusing, by the sender's system id
         (a second commander on the vehicle's link; from its STATUSTEXT, see
         `comms.autopilot_reports`).
+    battery_remaining: the battery's charge, fraction 0 … 1 (MAVSDK's `remaining_percent`,
+        which MAVSDK 4 gives in percent, 0 … 100); None until known.
+    battery_time_left_s: the autopilot's estimate of the battery's time left [s] (MAVSDK's
+        `time_remaining_s`); None when it gives none (0, negative or not finite).
     """
 
     position_enu_m: Vector3 | None = None
@@ -148,6 +152,25 @@ class VehicleTelemetry:
     connected: bool = False
     stamp_s: float | None = None
     foreign_commands: Mapping[int, int] = field(default_factory=dict)
+    battery_remaining: float | None = None
+    battery_time_left_s: float | None = None
+
+
+def battery_fields(battery: Any) -> dict[str, float | None]:
+    """`VehicleTelemetry`'s battery fields from a MAVSDK `Battery`: a fraction 0 … 1 and a
+    time left > 0, or None for what is missing, not finite or out of range."""
+    try:
+        percent = float(battery.remaining_percent)
+    except (AttributeError, TypeError, ValueError):
+        percent = math.nan
+    try:
+        left = float(battery.time_remaining_s)
+    except (AttributeError, TypeError, ValueError):
+        left = math.nan
+    remaining = min(max(percent / 100.0, 0.0), 1.0) if math.isfinite(percent) \
+        and percent >= 0.0 else None
+    return {"battery_remaining": remaining,
+            "battery_time_left_s": left if math.isfinite(left) and left > 0.0 else None}
 
 
 @dataclass(frozen=True)
@@ -193,11 +216,15 @@ class MavsdkVehicle:
         *,
         connect_timeout_s: float = 10.0,
         position_rate_hz: float | None = None,
+        battery_rate_hz: float | None = None,
     ) -> None:
+        """``position_rate_hz`` / ``battery_rate_hz``: ask the autopilot for these telemetry
+        rates at connect (None: its defaults; PX4 sends BATTERY_STATUS at 0.5 Hz)."""
         self.url = url
         self.limits = limits
         self.connect_timeout_s = connect_timeout_s
         self.position_rate_hz = position_rate_hz
+        self.battery_rate_hz = battery_rate_hz
         self._telemetry = VehicleTelemetry()
         self._counters = SetpointCounters()
         self._yaw_ned_deg: float | None = None
@@ -243,6 +270,11 @@ class MavsdkVehicle:
             self._subscribe(system, self._telemetry_plugin, self._changed)
             if self.position_rate_hz is not None:
                 await self._telemetry_plugin.set_rate_position_velocity_ned(self.position_rate_hz)
+            if self.battery_rate_hz is not None:
+                try:
+                    await self._telemetry_plugin.set_rate_battery(self.battery_rate_hz)
+                except TelemetryError as exc:  # its default rate stays: not a reason to stop
+                    _log.warning("battery rate %g Hz refused: %s", self.battery_rate_hz, exc)
         except BaseException:
             await stack.aclose()
             raise
@@ -303,6 +335,7 @@ class MavsdkVehicle:
             (tel.subscribe_flight_mode, lambda x: {"flight_mode": x.name}),
             (tel.subscribe_landed_state, lambda x: {"landed_state": x.name}),
             (tel.subscribe_heading, lambda x: {"heading_ned_deg": float(x.heading_deg)}),
+            (tel.subscribe_battery, battery_fields),
         ]
         for source, convert in feeds:
             self._spawn(self._follow(source, convert, changed, stamp=True), source)
@@ -543,6 +576,11 @@ class MavsdkVehicle:
             await self._act("hold", action.hold)
         if wait:
             await self.wait_for(lambda t: t.flight_mode == "HOLD", timeout_s, "hold")
+
+    async def return_to_launch(self) -> None:
+        """Fly home and land there (the autopilot's RTL); returns once it accepted."""
+        action = self._require(self._action)
+        await self._act("return to launch", action.return_to_launch)
 
     async def land(self, wait: bool = True, timeout_s: float = 120.0) -> None:
         """Land where it is; with `wait`, return once on the ground and disarmed."""

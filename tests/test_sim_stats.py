@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+from dataclasses import replace
 from pathlib import Path
 
 import pytest
@@ -22,15 +23,18 @@ def _stats(received: int, gap_s: float, failsafes: int) -> VehicleStats:
 def test_the_figures_are_printed_once_and_written_as_json(tmp_path: Path) -> None:
     lines: list[str] = []
     path = tmp_path / "logs" / "sim-stats.json"
-    report_stats({"u1": _stats(443, 0.0734, 0), "u2": _stats(12, 1.5, 2)}, path=path,
-                 out=lines.append)
-    assert lines == ["u1: 443 setpoints, largest offboard gap 73 ms, 0 failsafes",
-                     "u2: 12 setpoints, largest offboard gap 1500 ms, 2 failsafes"]
+    u2 = replace(_stats(12, 1.5, 2), battery_remaining=0.37, operator_mode_changes=1)
+    report_stats({"u1": _stats(443, 0.0734, 0), "u2": u2}, path=path, out=lines.append)
+    assert lines == ["u1: 443 setpoints, largest offboard gap 73 ms, 0 failsafes, battery 100 %",
+                     "u2: 12 setpoints, largest offboard gap 1500 ms, 2 failsafes, "
+                     "battery 37 %, 1 operator mode changes"]
     doc = json.loads(path.read_text())
     assert doc["format"] == STATS_FORMAT and doc["vehicles"]["u2"]["handler_errors"] == 2
     assert not list(path.parent.glob("*.part"))
     back = read_stats(path)
     assert back["u1"].max_offboard_gap_s == 0.0734 and back["u2"].setpoints_refused == 1
+    assert back["u2"].battery_remaining == 0.37 and back["u2"].operator_mode_changes == 1
+    assert back["u1"].battery_remaining == 1.0
     figures = read_vehicle_figures(path)
     assert figures == {"u1": VehicleFigures(443, 0.0734, 0), "u2": VehicleFigures(12, 1.5, 2)}
 

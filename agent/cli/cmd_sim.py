@@ -43,6 +43,18 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink system ids whose commands and setpoints the vehicles obey "
                         "(default: 1, the agent's MAVSDK, and 255, a ground station); others "
                         "are refused, counted and reported in a STATUSTEXT")
+    p.add_argument("--battery", action="append", default=[], metavar="UAV=FRACTION",
+                   help="UAV's battery charge at start, 0 … 1 (default 1: full; repeatable). "
+                        "Capacity: the scenario vehicle's endurance (s of full-speed flight), "
+                        "else 1200 s")
+    p.add_argument("--operator-events", type=Path, default=None, metavar="FILE",
+                   help="the operator's mode changes, scripted: a YAML/JSON list of "
+                        "{at_s: SIM_SECONDS, uav: UAV, mode: hold|position|rtl|land}, "
+                        "applied as from the RC / ground station")
+    p.add_argument("--gcs-base-port", type=int, default=None, metavar="PORT",
+                   help="also a ground-station MAVLink link per UAV, as PX4's second "
+                        "instance: UAV i sends to udp 127.0.0.1:PORT+i, where the ground "
+                        "station listens (replay.sim.gcs); default: none")
 
 
 def parse_home(text: str, flag: str = "--home") -> tuple[str, GeoPoint]:
@@ -61,12 +73,33 @@ def parse_home(text: str, flag: str = "--home") -> tuple[str, GeoPoint]:
         raise ScenarioError(f"{flag} {uav}", why) from None
 
 
+def parse_battery(text: str, uav_ids: set[str]) -> tuple[str, float]:
+    """``UAV=FRACTION`` as (uav, charge 0 … 1); ScenarioError naming ``--battery``."""
+    import math
+
+    from planner.fields import ScenarioError
+
+    uav, sep, rest = text.partition("=")
+    if not sep or not uav:
+        raise ScenarioError("--battery", f"must be UAV=FRACTION, got {text!r}")
+    if uav not in uav_ids:
+        raise ScenarioError("--battery", f"no UAV {uav!r} in the scenario")
+    try:
+        charge = float(rest)
+    except ValueError:
+        charge = math.nan
+    if not math.isfinite(charge) or not 0.0 <= charge <= 1.0:
+        raise ScenarioError(f"--battery {uav}", f"must be a fraction within 0 … 1, got {rest!r}")
+    return uav, charge
+
+
 def run(args: argparse.Namespace) -> int:
     from dataclasses import replace
 
     from planner.fields import ScenarioError
     from planner.scenario import load_scenario
     from replay.sim.fleet import SimSpecError, run_vehicles, vehicle_specs
+    from replay.sim.operator import load_operator_events
     from replay.sim.stats import report_stats
 
     scenario = load_scenario(args.scenario)
@@ -82,8 +115,26 @@ def run(args: argparse.Namespace) -> int:
     except SimSpecError as exc:
         flag = "--home" if args.home else "--origin" if args.origin else "--no-global-origin"
         raise ScenarioError(flag, str(exc)) from None
-    specs = [replace(s, commanders=tuple(args.commanders)) for s in built]
+    uav_ids = {s.uav_id for s in built}
+    batteries = dict(parse_battery(b, uav_ids) for b in args.battery)
+    events = () if args.operator_events is None else load_operator_events(
+        args.operator_events, uav_ids)
+    gcs = args.gcs_base_port
+    mavsdk_ports = {s.port for s in built}
+    if gcs is not None:
+        gcs_ports = set(range(gcs, gcs + len(built)))
+        if gcs < 1 or gcs + len(built) - 1 > 65535:
+            raise ScenarioError("--gcs-base-port", f"ports {gcs}..{gcs + len(built) - 1} "
+                                                   "must be within 1..65535")
+        if gcs_ports & mavsdk_ports:
+            raise ScenarioError("--gcs-base-port", f"ports {gcs}..{gcs + len(built) - 1} "
+                                                   "overlap the MAVSDK ports (--base-port)")
+    specs = [replace(s, commanders=tuple(args.commanders),
+                     battery=batteries.get(s.uav_id, 1.0),
+                     gcs_port=None if gcs is None else gcs + i)
+             for i, s in enumerate(built)]
     for spec in specs:
-        print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)
-    report_stats(run_vehicles(specs, args.time_scale), path=args.stats)
+        extra = f", ground station udp 127.0.0.1:{spec.gcs_port}" if spec.gcs_port else ""
+        print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}{extra}", flush=True)
+    report_stats(run_vehicles(specs, args.time_scale, operator_events=events), path=args.stats)
     return 0

@@ -17,7 +17,13 @@ The behaviour follows PX4 where it matters to an offboard companion computer:
   at most `a_max` of acceleration (`planner.pointmass.track_velocity`);
 - landing descends at `MPC_LAND_SPEED`; on the ground it disarms after
   `COM_DISARM_LAND`; armed on the ground without taking off it disarms after
-  `COM_DISARM_PRFLT` (negative disables either).
+  `COM_DISARM_PRFLT` (negative disables either);
+- Position (POSCTL) is flown without sticks: it holds like AUTO/LOITER;
+- any mode change out of OFFBOARD leaves it at once (whoever asks), and setpoints are
+  then not flown until OFFBOARD is requested again;
+- with a battery (`replay.sim.battery`), each physics step drains it; at 0 % in the air
+  it lands (PX4's emergency battery failsafe, counted in `battery_failsafes`); an
+  empty battery cannot arm.
 """
 
 from __future__ import annotations
@@ -36,6 +42,7 @@ from planner.pointmass import (
     stopping_point,
     track_velocity,
 )
+from replay.sim.battery import Battery
 
 GRAVITY_M_S2 = 9.80665
 _GROUND_TOL_M = 0.02
@@ -51,6 +58,7 @@ class VehicleModelError(ValueError):
 class Mode(Enum):
     """PX4 flight modes the vehicle flies: value is (main mode, sub mode)."""
 
+    POSCTL = (3, 0)
     READY = (4, 1)
     TAKEOFF = (4, 2)
     LOITER = (4, 3)
@@ -178,7 +186,9 @@ class PointMassAutopilot:
         limits: VehicleLimits | None = None,
         params: Mapping[str, float] | None = None,
         physics_dt_s: float = 0.01,
+        battery: Battery | None = None,
     ) -> None:
+        """``battery``: drained by the flight; None flies on an ideal supply (no drain)."""
         if len(start_ned_m) != 3 or not _finite(start_ned_m):
             raise VehicleModelError(f"start_ned_m must be 3 finite numbers, got {start_ned_m!r}")
         if not math.isfinite(physics_dt_s) or physics_dt_s <= 0.0:
@@ -203,6 +213,8 @@ class PointMassAutopilot:
         self.landed_state = LandedState.ON_GROUND
         self.failsafe_count = 0
         self.offboard_lost = False
+        self.battery = battery
+        self.battery_failsafes = 0
 
         self._has_flown = False
         self._ground_since_s: float | None = None
@@ -252,6 +264,8 @@ class PointMassAutopilot:
             return CommandResult.ACCEPTED
         if not force and not self.on_ground:
             return CommandResult.DENIED
+        if not force and self.battery is not None and self.battery.empty:
+            return CommandResult.DENIED
         self.armed = True
         self._armed_at_s = self.sim_s
         self._has_flown = False
@@ -275,8 +289,9 @@ class PointMassAutopilot:
             self.mode = Mode.OFFBOARD
             self.offboard_lost = False
             return CommandResult.ACCEPTED
-        if mode is Mode.LOITER:
+        if mode in (Mode.LOITER, Mode.POSCTL):
             self._enter_hold()
+            self.mode = mode
             return CommandResult.ACCEPTED
         if mode is Mode.TAKEOFF:
             return self.takeoff()
@@ -441,7 +456,19 @@ class PointMassAutopilot:
         self.acceleration = (v - v_old) / dt if dt > 0.0 else np.zeros(3)
         self.position, self.velocity = p, v
         self._turn(dt)
+        self._drain(dt)
         self._transitions()
+
+    def _drain(self, dt: float) -> None:
+        battery = self.battery
+        if battery is None:
+            return
+        speed = math.sqrt(float(np.dot(self.velocity, self.velocity)))
+        battery.step(dt, armed=self.armed, in_air=not self.on_ground, speed_m_s=speed,
+                     v_max_m_s=self.limits.v_max_m_s)
+        if battery.empty and self.armed and not self.on_ground and self.mode is not Mode.LAND:
+            self.land()
+            self.battery_failsafes += 1
 
     def _turn(self, dt: float) -> None:
         if self.mode is Mode.OFFBOARD and self._sp_yaw is not None:

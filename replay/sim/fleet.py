@@ -12,6 +12,13 @@ position (0, 0, 0)): the geodetic point of its scenario start (ground below it) 
 scenario's frame (its ``origin``, else `planner.geo.DEFAULT_ORIGIN`, PX4 SITL's home), or a
 home given per vehicle. ``shared_origin`` gives them all the scenario's origin instead, their
 local positions then being the scenario frame's (in NED), as before per-vehicle origins.
+
+Each vehicle has a battery (`replay.sim.battery`) sized by its scenario ``endurance``
+(`replay.sim.battery.DEFAULT_ENDURANCE_S` without one) and, with a ``gcs_port``, a second
+MAVLink link for a ground station: it sends to ``udpout:HOST:GCS_PORT``, where the ground
+station listens (as PX4 SITL's second instance sends to QGroundControl on 14550). The
+runner applies an operator's scripted mode changes (`replay.sim.operator`) at their sim
+times.
 """
 
 from __future__ import annotations
@@ -29,11 +36,13 @@ from typing import TYPE_CHECKING
 
 from planner.frames import enu_to_ned
 from planner.geo import enu_to_geodetic, geodetic_to_enu, geodetic_to_ned
-from replay.sim.autopilot import PointMassAutopilot, VehicleLimits
+from replay.sim.autopilot import CommandResult, PointMassAutopilot, VehicleLimits
+from replay.sim.battery import Battery
 from replay.sim.clock import Clock, RealTimeClock
 from replay.sim.commanders import DEFAULT_COMMANDERS
 from replay.sim.geodesy import DEFAULT_ORIGIN, GeoPoint
 from replay.sim.mavlink_vehicle import MavlinkVehicle, VehicleStats
+from replay.sim.operator import OperatorEvent, OperatorScript
 from replay.sim.udp_link import UdpLink
 
 if TYPE_CHECKING:
@@ -74,6 +83,12 @@ class VehicleSpec:
     """Its EKF origin (local NED (0, 0, 0)); None: the fleet's origin."""
     publish_origin: bool = True
     """False: a vehicle without a global origin (no GPS_GLOBAL_ORIGIN)."""
+    endurance_s: float | None = None
+    """Full-speed flight time of a full battery [s]; None: the battery model's default."""
+    battery: float = 1.0
+    """Start charge, fraction of full, 0 … 1."""
+    gcs_port: int | None = None
+    """Where a ground station listens for this vehicle's second link; None: no such link."""
 
     def __post_init__(self) -> None:
         if not 0 < self.port < 65536:
@@ -84,6 +99,15 @@ class VehicleSpec:
             raise SimSpecError(f"{self.uav_id}: system_id must be in 1..255")
         if not self.commanders or not all(1 <= s <= 255 for s in self.commanders):
             raise SimSpecError(f"{self.uav_id}: commanders must be system ids in 1..255")
+        if not math.isfinite(self.battery) or not 0.0 <= self.battery <= 1.0:
+            raise SimSpecError(f"{self.uav_id}: battery must be within 0 … 1, got "
+                               f"{self.battery!r}")
+        if self.endurance_s is not None and (not math.isfinite(self.endurance_s)
+                                             or self.endurance_s <= 0.0):
+            raise SimSpecError(f"{self.uav_id}: endurance_s must be finite and > 0")
+        if self.gcs_port is not None and not 0 < self.gcs_port < 65536:
+            raise SimSpecError(f"{self.uav_id}: gcs_port must be in 1..65535, got "
+                               f"{self.gcs_port}")
 
     @property
     def vehicle_url(self) -> str:
@@ -119,41 +143,78 @@ def build_vehicle(
     """A vehicle for `spec` on its own UDP socket."""
     try:
         limits = VehicleLimits(v_max_m_s=spec.v_max_m_s, a_max_m_s2=spec.a_max_m_s2)
-        model = PointMassAutopilot(spec.start_ned_m, limits, spec.params, physics_dt_s)
+        battery = Battery(spec.endurance_s, spec.battery)
+        model = PointMassAutopilot(spec.start_ned_m, limits, spec.params, physics_dt_s,
+                                   battery=battery)
     except ValueError as exc:
         raise SimSpecError(f"{spec.uav_id}: {exc}") from exc
+    link = UdpLink(spec.vehicle_url)
+    try:
+        gcs = None if spec.gcs_port is None else UdpLink(f"udpout:{spec.host}:{spec.gcs_port}")
+    except BaseException:
+        link.close()
+        raise
     return MavlinkVehicle(
-        model, UdpLink(spec.vehicle_url), clock, system_id=spec.system_id,
+        model, link, clock, system_id=spec.system_id,
         origin=spec.origin if spec.origin is not None else origin,
-        commanders=spec.commanders, publish_origin=spec.publish_origin,
+        commanders=spec.commanders, publish_origin=spec.publish_origin, gcs_link=gcs,
     )
 
 
 def _check_unique(specs: Sequence[VehicleSpec]) -> None:
     ids = [s.uav_id for s in specs]
     ports = [(s.host, s.port) for s in specs]
+    ports += [(s.host, s.gcs_port) for s in specs if s.gcs_port is not None]
     if len(set(ids)) != len(ids):
         raise SimSpecError(f"duplicate uav_id in {ids}")
     if len(set(ports)) != len(ports):
-        raise SimSpecError(f"duplicate port in {[p for _, p in ports]}")
+        raise SimSpecError(f"duplicate port in {[p for _, p in ports]} (MAVSDK and "
+                           f"ground-station ports must all differ)")
 
 
 class VehicleRunner:
-    """Serves several vehicles from one thread until a stop event is set."""
+    """Serves several vehicles from one thread until a stop event is set, applying the
+    operator's scripted mode changes (`replay.sim.operator`) as their times come; each
+    applied event is told to `say` (one line)."""
 
-    def __init__(self, vehicles: Mapping[str, MavlinkVehicle], clock: Clock) -> None:
+    def __init__(
+        self,
+        vehicles: Mapping[str, MavlinkVehicle],
+        clock: Clock,
+        operator_events: Sequence[OperatorEvent] = (),
+        say: Callable[[str], None] | None = None,
+    ) -> None:
         self.vehicles = dict(vehicles)
         self.clock = clock
+        unknown = {e.uav for e in operator_events} - set(self.vehicles)
+        if unknown:
+            raise SimSpecError(f"operator event for unknown UAV {sorted(unknown)[0]!r}")
+        self._script = OperatorScript(operator_events)
+        self._say = say if say is not None else (lambda line: print(line, flush=True))
+
+    def _apply_operator_events(self) -> None:
+        if not len(self._script):
+            return
+        for event in self._script.due(self.clock.sim_s()):
+            vehicle = self.vehicles[event.uav]
+            before = vehicle.snapshot().mode
+            result = vehicle.operator_set_mode(event.mode.autopilot_mode)
+            outcome = "" if result is CommandResult.ACCEPTED else f": {result.name}"
+            self._say(f"{event.uav}: operator mode {event.mode.value} at {event.at_s:g} s "
+                      f"(was {before.name}){outcome}")
 
     def run(self, stop: threading.Event) -> None:
         with selectors.DefaultSelector() as selector:
             for vehicle in self.vehicles.values():
                 selector.register(vehicle.link, selectors.EVENT_READ, vehicle)
+                if vehicle.gcs_link is not None:
+                    selector.register(vehicle.gcs_link, selectors.EVENT_READ, vehicle)
             wake = {id(v): v.update() for v in self.vehicles.values()}
             while not stop.is_set():
                 now = self.clock.link_s()
                 timeout = min(max(min(wake.values(), default=now) - now, 0.0), _MAX_WAIT_S)
                 ready = {id(key.data) for key, _ in selector.select(timeout)}
+                self._apply_operator_events()
                 now = self.clock.link_s()
                 for vehicle in self.vehicles.values():
                     if id(vehicle) in ready or wake[id(vehicle)] <= now:
@@ -196,7 +257,8 @@ class RunningVehicles:
 
 
 def _build_all(
-    specs: Iterable[VehicleSpec], clock: Clock, origin: GeoPoint
+    specs: Iterable[VehicleSpec], clock: Clock, origin: GeoPoint,
+    operator_events: Sequence[OperatorEvent] = (), say: Callable[[str], None] | None = None,
 ) -> VehicleRunner:
     spec_list = list(specs)
     _check_unique(spec_list)
@@ -208,16 +270,25 @@ def _build_all(
         for vehicle in vehicles.values():
             vehicle.close()
         raise
-    return VehicleRunner(vehicles, clock)
+    try:
+        return VehicleRunner(vehicles, clock, operator_events, say)
+    except BaseException:
+        for vehicle in vehicles.values():
+            vehicle.close()
+        raise
 
 
 def start_vehicles(
     specs: Iterable[VehicleSpec],
     time_scale: float = 1.0,
     origin: GeoPoint = DEFAULT_ORIGIN,
+    *,
+    operator_events: Sequence[OperatorEvent] = (),
+    say: Callable[[str], None] | None = None,
 ) -> RunningVehicles:
     """Start the vehicles in a background thread (real time × `time_scale` for the physics)."""
-    return RunningVehicles(_build_all(specs, RealTimeClock(time_scale), origin))
+    return RunningVehicles(_build_all(specs, RealTimeClock(time_scale), origin,
+                                      operator_events, say))
 
 
 def run_vehicles(
@@ -227,6 +298,8 @@ def run_vehicles(
     origin: GeoPoint = DEFAULT_ORIGIN,
     stop: threading.Event | None = None,
     on_ready: Callable[[Mapping[str, MavlinkVehicle]], None] | None = None,
+    operator_events: Sequence[OperatorEvent] = (),
+    say: Callable[[str], None] | None = None,
 ) -> dict[str, VehicleStats]:
     """Serve the vehicles in this thread until `stop` is set or SIGINT / SIGTERM arrives.
 
@@ -234,7 +307,7 @@ def run_vehicles(
     previous ones are restored on return. Returns each vehicle's stats.
     """
     stop_event = stop if stop is not None else threading.Event()
-    runner = _build_all(specs, RealTimeClock(time_scale), origin)
+    runner = _build_all(specs, RealTimeClock(time_scale), origin, operator_events, say)
     previous: dict[signal.Signals,
                    Callable[[int, types.FrameType | None], object] | int | None] = {}
 
@@ -320,7 +393,9 @@ def vehicle_specs(
         specs.append(VehicleSpec(v.id, base_port + i, (float(north), float(east), float(down)),
                                  v.v_max, v.a_max, system_id=1 + i,
                                  params={"MIS_TAKEOFF_ALT": float(takeoff)}, origin=home,
-                                 publish_origin=v.id not in withheld))
+                                 publish_origin=v.id not in withheld,
+                                 endurance_s=v.endurance if math.isfinite(v.endurance)
+                                 else None))
     return specs
 
 

@@ -47,9 +47,25 @@ GF_ACTION 2: on entering a breach, in the air, the vehicle switches to hold (AUT
 braking to a stop) and says so in a STATUSTEXT; arming inside a breach is denied.
 
 Telemetry: LOCAL_POSITION_NED, GLOBAL_POSITION_INT, GPS_GLOBAL_ORIGIN, ATTITUDE,
-EXTENDED_SYS_STATE, SYS_STATUS, HOME_POSITION, GPS_RAW_INT at the rates in
+EXTENDED_SYS_STATE, SYS_STATUS, BATTERY_STATUS, HOME_POSITION, GPS_RAW_INT at the rates in
 `DEFAULT_RATES_HZ` (changeable with SET_MESSAGE_INTERVAL), AUTOPILOT_VERSION on
 request.
+
+The battery (`replay.sim.battery`, the model's `battery`): BATTERY_STATUS at PX4's 0.5 Hz
+(its onboard link's default; pack voltage in ``voltages[0]`` [mV], the other cells 65535,
+current [cA], consumed [mAh], remaining [%], time remaining [s, sim; 0: unknown], charge
+state) and SYS_STATUS's battery fields from the same state; a vehicle without a battery
+reports a full one, time remaining unknown. A STATUSTEXT says when the charge falls to
+PX4's low / critical / emergency levels, and when an empty battery makes it land.
+
+The operator: a mode change from the pilot's RC or a ground station, not from the
+companion computer, is `operator_set_mode` (an `--operator-events` script) or any
+mode change commanded on the ground-station link ``gcs_link`` (PX4's second MAVLink
+instance: heartbeats at 1 Hz and on each mode change, command acks and STATUSTEXTs;
+commands from its commanders only, as on the first link). Either is counted in
+`VehicleStats.operator_mode_changes`. Leaving OFFBOARD this way is at once, and
+setpoints are then stored but not flown (`setpoints_ignored`) until OFFBOARD is
+requested again.
 """
 
 from __future__ import annotations
@@ -67,6 +83,7 @@ import numpy as np
 from pymavlink.dialects.v20 import common as mavlink
 
 from replay.sim.autopilot import PARAMS, CommandResult, LandedState, Mode, PointMassAutopilot
+from replay.sim.battery import Battery, ChargeState
 from replay.sim.clock import Clock, LockStepClock
 from replay.sim.commanders import DEFAULT_COMMANDERS, CommanderFilter
 from replay.sim.fence import FenceService
@@ -79,6 +96,7 @@ _log = logging.getLogger(__name__)
 DEFAULT_RATES_HZ: Mapping[int, float] = {
     mavlink.MAVLINK_MSG_ID_HEARTBEAT: 1.0,
     mavlink.MAVLINK_MSG_ID_SYS_STATUS: 1.0,
+    mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: 0.5,
     mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: 4.0,
     mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: 30.0,
     mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: 10.0,
@@ -117,6 +135,11 @@ _SENSORS = (
 _POS_IGNORE = 0b111
 _VEL_IGNORE = 0b111 << 3
 _YAW_IGNORE = mavlink.POSITION_TARGET_TYPEMASK_YAW_IGNORE
+_MODE_COMMANDS = frozenset({mavlink.MAV_CMD_DO_SET_MODE, mavlink.MAV_CMD_NAV_LAND,
+                            mavlink.MAV_CMD_NAV_RETURN_TO_LAUNCH})
+"""Commands that change the flight mode (an operator's mode change on the GCS link)."""
+_UNUSED_CELL_MV = 65535
+_INT16_MAX = 2**15 - 1
 
 
 @dataclass(frozen=True)
@@ -149,6 +172,14 @@ class VehicleStats:
     foreign_commands: Mapping[int, int] = field(default_factory=dict)
     fence_breaches: int = 0
     """Times the vehicle entered a fence breach in the air (and held)."""
+    setpoints_ignored: int = 0
+    """Valid setpoints received outside OFFBOARD: stored, not flown."""
+    operator_mode_changes: int = 0
+    """Mode changes by the operator (RC / ground station: a script event or the GCS link)."""
+    battery_remaining: float = 1.0
+    """The battery's charge, fraction of full (1 without a battery model)."""
+    battery_failsafes: int = 0
+    """Landings forced by an empty battery."""
 
 
 @dataclass(frozen=True)
@@ -164,6 +195,7 @@ class VehicleSnapshot:
     mode: Mode
     landed_state: LandedState
     failsafe_count: int
+    battery_remaining: float = 1.0
 
 
 def _int(value: float) -> int | None:
@@ -198,14 +230,21 @@ class MavlinkVehicle:
         rates_hz: Mapping[int, float] | None = None,
         commanders: Collection[int] | None = None,
         publish_origin: bool = True,
+        gcs_link: UdpLink | None = None,
     ) -> None:
         """``origin``: the EKF origin, where local NED (0, 0, 0) is. ``commanders``: the
         system ids whose commands and setpoints it obeys besides its own (default: the
         agent's and the ground station's, `DEFAULT_COMMANDERS`). ``publish_origin``: False
         simulates a vehicle without a global origin (no GPS_GLOBAL_ORIGIN nor
-        GLOBAL_POSITION_INT)."""
+        GLOBAL_POSITION_INT). ``gcs_link``: a second link, the ground station's."""
         self.model = model
         self.link = link
+        self.gcs_link = gcs_link
+        self._gcs_mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=component_id)
+        self._gcs_mav.robust_parsing = True
+        self._gcs_next_hb = 0.0
+        self._reply_gcs = False  # while handling a ground-station message: answer there
+        self._gcs_announced: tuple[bool, Mode] | None = None
         self.clock = clock
         self.system_id = system_id
         self.component_id = component_id
@@ -230,6 +269,7 @@ class MavlinkVehicle:
         self._senders: dict[int, Callable[[], mavlink.MAVLink_message]] = {
             mavlink.MAVLINK_MSG_ID_HEARTBEAT: self._heartbeat,
             mavlink.MAVLINK_MSG_ID_SYS_STATUS: self._sys_status,
+            mavlink.MAVLINK_MSG_ID_BATTERY_STATUS: self._battery_status,
             mavlink.MAVLINK_MSG_ID_EXTENDED_SYS_STATE: self._extended_sys_state,
             mavlink.MAVLINK_MSG_ID_LOCAL_POSITION_NED: self._local_position,
             mavlink.MAVLINK_MSG_ID_GLOBAL_POSITION_INT: self._global_position,
@@ -257,6 +297,10 @@ class MavlinkVehicle:
         self._messages: Counter[str] = Counter()
         self._handler_errors = 0
         self._link_now = 0.0
+        self._sp_ignored = 0
+        self._operator_changes = 0
+        self._battery_state = self._charge_state()
+        self._battery_failsafes_told = 0
 
     # ---- driving -------------------------------------------------------------------
 
@@ -269,14 +313,14 @@ class MavlinkVehicle:
             link_now = self.clock.link_s()
             self._link_now = link_now
             self.model.advance_to(self.clock.sim_s())
-            for data in self.link.receive_all():
-                for msg in self._mav.parse_buffer(data) or []:
-                    try:
-                        self._handle(msg, link_now)
-                    except (ValueError, TypeError, OverflowError, struct.error) as exc:
-                        # A message with out-of-range fields: drop it, keep flying.
-                        self._handler_errors += 1
-                        _log.warning("dropped %s: %s", msg.get_type(), exc)
+            self._receive(self.link, self._mav, link_now)
+            if self.gcs_link is not None:
+                self._reply_gcs = True
+                try:
+                    self._receive(self.gcs_link, self._gcs_mav, link_now)
+                finally:
+                    self._reply_gcs = False
+            self._check_battery()
             self._check_fence(link_now)
             last_sp = self.model.last_setpoint_link_s
             if self.model.check_offboard_loss(link_now) and last_sp is not None:
@@ -285,8 +329,68 @@ class MavlinkVehicle:
                 self._send(self._mav.statustext_encode(
                     mavlink.MAV_SEVERITY_WARNING, text.encode("ascii")))
             self._send_due(link_now)
+            self._send_gcs_due(link_now)
             return self._next_wakeup()
 
+    def _receive(self, link: UdpLink, codec: mavlink.MAVLink, link_now: float) -> None:
+        for data in link.receive_all():
+            for msg in codec.parse_buffer(data) or []:
+                try:
+                    self._handle(msg, link_now)
+                except (ValueError, TypeError, OverflowError, struct.error) as exc:
+                    # A message with out-of-range fields: drop it, keep flying.
+                    self._handler_errors += 1
+                    _log.warning("dropped %s: %s", msg.get_type(), exc)
+
+    def operator_set_mode(self, mode: Mode) -> CommandResult:
+        """A mode change by the operator (RC switch or ground station), now. Counted when
+        accepted; thread-safe."""
+        with self._lock:
+            link_now = self.clock.link_s()
+            self.model.advance_to(self.clock.sim_s())
+            result = self.model.set_mode(mode, link_now)
+            if result is CommandResult.ACCEPTED:
+                self._operator_changes += 1
+            return result
+
+    def _charge_state(self) -> ChargeState:
+        battery = self.model.battery
+        return ChargeState.OK if battery is None else battery.state
+
+    def _check_battery(self) -> None:
+        """STATUSTEXT on a worse charge state and on each empty-battery landing."""
+        state = self._charge_state()
+        if state > self._battery_state:
+            text = {ChargeState.LOW: "Low battery level! Return advised",
+                    ChargeState.CRITICAL: "Critical battery level! Return now",
+                    ChargeState.EMERGENCY: "Emergency battery level! Land now"}.get(state)
+            if text is not None:
+                self._broadcast_text(mavlink.MAV_SEVERITY_WARNING
+                                     if state is ChargeState.LOW
+                                     else mavlink.MAV_SEVERITY_CRITICAL, text)
+        self._battery_state = state
+        if self.model.battery_failsafes > self._battery_failsafes_told:
+            self._battery_failsafes_told = self.model.battery_failsafes
+            self._broadcast_text(mavlink.MAV_SEVERITY_EMERGENCY,
+                                 "Battery empty: emergency landing (battery failsafe)")
+
+    def _broadcast_text(self, severity: int, text: str) -> None:
+        msg = self._mav.statustext_encode(severity, text.encode("ascii")[:50])
+        self.link.send(msg.pack(self._mav))
+        if self.gcs_link is not None:
+            self.gcs_link.send(msg.pack(self._gcs_mav))
+
+    def _send_gcs_due(self, link_now: float) -> None:
+        if self.gcs_link is None:
+            return
+        state = (self.model.armed, self.model.mode)
+        if state != self._gcs_announced:  # show a mode or arming change at once
+            self._gcs_next_hb = link_now
+        if link_now >= self._gcs_next_hb:
+            self._gcs_announced = state
+            self.gcs_link.send(self._heartbeat_message().pack(self._gcs_mav))
+            next_due = self._gcs_next_hb + 1.0
+            self._gcs_next_hb = next_due if next_due > link_now else link_now + 1.0
     def _check_fence(self, link_now: float) -> None:
         """PX4's GF_ACTION 2: hold on entering a breach in the air."""
         m = self.model
@@ -338,7 +442,15 @@ class MavlinkVehicle:
                 handler_errors=self._handler_errors,
                 foreign_commands=self._commanders.refused,
                 fence_breaches=self._fence_breaches,
+                setpoints_ignored=self._sp_ignored,
+                operator_mode_changes=self._operator_changes,
+                battery_remaining=self._battery_charge(),
+                battery_failsafes=self.model.battery_failsafes,
             )
+
+    def _battery_charge(self) -> float:
+        battery = self.model.battery
+        return 1.0 if battery is None else battery.charge
 
     def snapshot(self) -> VehicleSnapshot:
         with self._lock:
@@ -353,6 +465,7 @@ class MavlinkVehicle:
                 mode=m.mode,
                 landed_state=m.landed_state,
                 failsafe_count=m.failsafe_count,
+                battery_remaining=self._battery_charge(),
             )
 
     # ---- incoming ------------------------------------------------------------------
@@ -389,7 +502,9 @@ class MavlinkVehicle:
             if msg.base_mode & mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED:
                 mode = Mode.from_custom_mode(msg.custom_mode)
                 if mode is not None:
-                    self.model.set_mode(mode, link_now)
+                    result = self.model.set_mode(mode, link_now)
+                    if self._reply_gcs and result is CommandResult.ACCEPTED:
+                        self._operator_changes += 1
         elif kind == "PARAM_REQUEST_READ":
             self._param_read(msg)
         elif kind == "PARAM_REQUEST_LIST":
@@ -424,6 +539,8 @@ class MavlinkVehicle:
         if not ok:
             self._sp_refused += 1
             return
+        if not in_offboard:
+            self._sp_ignored += 1
         if in_offboard and self._sp_times:
             self._max_gap = max(self._max_gap, link_now - self._sp_times[-1])
         self._sp_received += 1
@@ -484,6 +601,8 @@ class MavlinkVehicle:
             result, follow_up = CommandResult.ACCEPTED, self._home_position()
         else:
             result = CommandResult.UNSUPPORTED
+        if self._reply_gcs and command in _MODE_COMMANDS and result is CommandResult.ACCEPTED:
+            self._operator_changes += 1
         self._send(self._mav.command_ack_encode(
             command, int(result), 0, 0, msg.get_srcSystem(), msg.get_srcComponent()
         ))
@@ -552,7 +671,11 @@ class MavlinkVehicle:
     # ---- outgoing ------------------------------------------------------------------
 
     def _send(self, msg: mavlink.MAVLink_message) -> None:
-        self.link.send(msg.pack(self._mav))
+        """To the main link, or while handling a ground-station message, back to it."""
+        if self._reply_gcs and self.gcs_link is not None:
+            self.gcs_link.send(msg.pack(self._gcs_mav))
+        else:
+            self.link.send(msg.pack(self._mav))
 
     def _send_due(self, link_now: float) -> None:
         state = (self.model.armed, self.model.mode)
@@ -570,20 +693,44 @@ class MavlinkVehicle:
         return int(self.model.sim_s * 1000.0) & 0xFFFFFFFF
 
     def _heartbeat(self) -> mavlink.MAVLink_message:
+        self._last_announced = (self.model.armed, self.model.mode)
+        return self._heartbeat_message()
+
+    def _heartbeat_message(self) -> mavlink.MAVLink_message:
         m = self.model
         base = mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED
         if m.armed:
             base |= mavlink.MAV_MODE_FLAG_SAFETY_ARMED
         status = mavlink.MAV_STATE_ACTIVE if m.armed else mavlink.MAV_STATE_STANDBY
-        self._last_announced = (m.armed, m.mode)
         return self._mav.heartbeat_encode(
             mavlink.MAV_TYPE_QUADROTOR, mavlink.MAV_AUTOPILOT_PX4, base, m.mode.custom_mode,
             status,
         )
 
+    def _battery_readings(self) -> tuple[int, int, int, int, ChargeState, int]:
+        """Voltage [mV], current [cA, -1 unknown], remaining [%], time remaining [s, 0
+        unknown], charge state, consumed [mAh] (-1 unknown), all in MAVLink's ranges."""
+        battery: Battery | None = self.model.battery
+        if battery is None:
+            return 16_800, -1, 100, 0, ChargeState.OK, -1
+        left = battery.time_remaining_s
+        return (round(battery.voltage_v * 1000.0),
+                min(round(battery.current_a * 100.0), _INT16_MAX),
+                round(battery.charge * 100.0),
+                0 if left is None else min(round(left), _INT32_UNSET - 1),
+                battery.state, round(battery.consumed_mah))
+
     def _sys_status(self) -> mavlink.MAVLink_message:
+        mv, ca, percent, _, _, _ = self._battery_readings()
         return self._mav.sys_status_encode(
-            _SENSORS, _SENSORS, _SENSORS, 100, 16_000, -1, 100, 0, 0, 0, 0, 0, 0
+            _SENSORS, _SENSORS, _SENSORS, 100, mv, ca, percent, 0, 0, 0, 0, 0, 0
+        )
+
+    def _battery_status(self) -> mavlink.MAVLink_message:
+        mv, ca, percent, left, state, consumed = self._battery_readings()
+        return self._mav.battery_status_encode(
+            0, mavlink.MAV_BATTERY_FUNCTION_ALL, mavlink.MAV_BATTERY_TYPE_LIPO, _INT16_MAX,
+            [mv] + [_UNUSED_CELL_MV] * 9, ca, consumed, -1, percent, left, int(state),
         )
 
     def _extended_sys_state(self) -> mavlink.MAVLink_message:

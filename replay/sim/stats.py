@@ -7,8 +7,14 @@ place of the printed text).
 
 The file: ``{"format": 1, "vehicles": {UAV id: {"setpoints_received": int,
 "setpoints_refused": int, "setpoints_unsupported": int, "max_offboard_gap_s": float,
-"failsafe_count": int, "handler_errors": int, "foreign_commands": int}}}``
-(``foreign_commands``: commands and setpoints refused from systems not allowed to command).
+"failsafe_count": int, "handler_errors": int, "foreign_commands": int,
+"setpoints_ignored": int, "operator_mode_changes": int, "battery_remaining": float,
+"battery_failsafes": int}}}``
+(``foreign_commands``: commands and setpoints refused from systems not allowed to command;
+``setpoints_ignored``: valid setpoints received outside offboard, not flown;
+``operator_mode_changes``: mode changes by the operator, scripted or from the ground
+station's link; ``battery_remaining``: the final charge, fraction of full;
+``battery_failsafes``: landings forced by an empty battery).
 """
 
 from __future__ import annotations
@@ -43,13 +49,23 @@ class SimStats:
     handler_errors: int
     foreign_commands: int
     """Commands and setpoints refused from systems that may not command the vehicle."""
+    setpoints_ignored: int
+    """Valid setpoints received outside offboard: not flown."""
+    operator_mode_changes: int
+    """Mode changes by the operator (scripted or on the ground station's link)."""
+    battery_remaining: float
+    """The battery's final charge, fraction of full."""
+    battery_failsafes: int
+    """Landings forced by an empty battery."""
 
     @classmethod
     def of(cls, stats: VehicleStats) -> SimStats:
         return cls(stats.setpoints_received, stats.setpoints_refused,
                    stats.setpoints_unsupported, stats.max_offboard_gap_s,
                    stats.failsafe_count, stats.handler_errors,
-                   sum(stats.foreign_commands.values()))
+                   sum(stats.foreign_commands.values()), stats.setpoints_ignored,
+                   stats.operator_mode_changes, stats.battery_remaining,
+                   stats.battery_failsafes)
 
     @classmethod
     def from_json(cls, uav_id: str, doc: Any) -> SimStats:
@@ -69,9 +85,14 @@ class SimStats:
 
     def line(self, uav_id: str) -> str:
         return (f"{uav_id}: {self.setpoints_received} setpoints, largest offboard gap "
-                f"{self.max_offboard_gap_s * 1000:.0f} ms, {self.failsafe_count} failsafes"
+                f"{self.max_offboard_gap_s * 1000:.0f} ms, {self.failsafe_count} failsafes, "
+                f"battery {self.battery_remaining * 100:.0f} %"
                 + (f", {self.foreign_commands} commands refused from other systems"
-                   if self.foreign_commands else ""))
+                   if self.foreign_commands else "")
+                + (f", {self.operator_mode_changes} operator mode changes"
+                   if self.operator_mode_changes else "")
+                + (f", {self.battery_failsafes} battery failsafes"
+                   if self.battery_failsafes else ""))
 
 
 def report_stats(stats: Mapping[str, VehicleStats], *, path: Path | None = None,
