@@ -43,6 +43,17 @@ class GroundStation:
         self.last_heartbeat: mavlink.MAVLink_heartbeat_message | None = None
         self.status_texts: list[str] = []
 
+    @property
+    def system_id(self) -> int:
+        """The MAVLink system id it sends as."""
+        return int(self._mav.srcSystem)
+
+    @system_id.setter
+    def system_id(self, value: int) -> None:
+        if not 1 <= value <= 255:
+            raise ValueError(f"system_id must be in 1..255, got {value}")
+        self._mav.srcSystem = value
+
     def __enter__(self) -> GroundStation:
         return self
 

@@ -424,6 +424,8 @@ class MavlinkVehicle:
 
     def close(self) -> None:
         self.link.close()
+        if self.gcs_link is not None:
+            self.gcs_link.close()
 
     # ---- readers -------------------------------------------------------------------
 
