@@ -137,6 +137,7 @@ async def _setpoints_are_not_flown(vehicle: MavsdkVehicle, mode: str) -> None:
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_an_operator_event_takes_a_vehicle_out_of_offboard(tmp_path: Path) -> None:
     """`skein sim --operator-events` as a process, time scale 4; the event at 48 s sim
     (12 s wall) finds the vehicle flying east in offboard (reached about 6 s after the start
@@ -182,6 +183,7 @@ def test_an_operator_event_takes_a_vehicle_out_of_offboard(tmp_path: Path) -> No
 
 
 @pytest.mark.integration
+@pytest.mark.slow
 def test_a_ground_station_switches_modes_over_its_own_link() -> None:
     """Real UDP: MAVSDK flies in offboard on the first link; a `GroundStation` (system 255)
     on the second picks Hold, then Position, then Return (about 6 s)."""
