@@ -186,7 +186,8 @@ def test_an_operator_event_takes_a_vehicle_out_of_offboard(tmp_path: Path) -> No
 @pytest.mark.slow
 def test_a_ground_station_switches_modes_over_its_own_link() -> None:
     """Real UDP: MAVSDK flies in offboard on the first link; a `GroundStation` (system 255)
-    on the second picks Hold, then Position, then Return (about 6 s)."""
+    on the second picks Hold, then Position, then (after the companion's offboard again and
+    its RTL) Return and Land (about 7 s)."""
     spec = VehicleSpec("uav0", free_udp_port(), (0.0, 0.0, 0.0), 5.0, 3.0,
                        params={"MIS_TAKEOFF_ALT": 3.0}, gcs_port=free_udp_port())
     assert spec.gcs_port is not None
@@ -211,22 +212,28 @@ def test_a_ground_station_switches_modes_over_its_own_link() -> None:
                     is CommandResult.ACCEPTED
                 await vehicle.wait_for(lambda t: t.flight_mode == "POSCTL", 3.0, "POSCTL")
                 await _setpoints_are_not_flown(vehicle, "POSCTL")
-                assert await asyncio.to_thread(gcs.set_mode, OperatorMode.RTL) \
-                    is CommandResult.ACCEPTED
-                await vehicle.wait_for(lambda t: t.flight_mode == "RETURN_TO_LAUNCH", 3.0,
-                                       "RTL")
-                await asyncio.to_thread(gcs.wait_for, "HEARTBEAT", 2.0)
-                assert gcs.mode() is Mode.RTL
-                # Offboard requested again by the companion: accepted, setpoints flown again.
-                await vehicle.start_offboard((1.0, 0.0, 0.0))
-                await _stream_until(vehicle, (1.0, 0.0, 0.0),
-                                    lambda t: t.velocity_enu_m_s is not None
-                                    and t.velocity_enu_m_s[0] > 0.9, 5.0)
+                # Offboard requested again by the companion: accepted, setpoints flown again
+                # (15 m east: the return home takes a few seconds of sim time).
+                await vehicle.start_offboard((3.0, 0.0, 0.0))
+                await _stream_until(vehicle, (3.0, 0.0, 0.0),
+                                    lambda t: t.position_enu_m is not None
+                                    and t.position_enu_m[0] > 15.0, 10.0)
                 await vehicle.return_to_launch()
                 await vehicle.wait_for(lambda t: t.flight_mode == "RETURN_TO_LAUNCH", 3.0,
                                        "RTL by the companion")
+                assert await asyncio.to_thread(gcs.set_mode, OperatorMode.RTL) \
+                    is CommandResult.ACCEPTED
+                assert await asyncio.to_thread(gcs.set_mode, OperatorMode.LAND) \
+                    is CommandResult.ACCEPTED
+                await vehicle.wait_for(lambda t: t.flight_mode == "LAND", 3.0, "LAND")
+                for _ in range(3):  # the GCS link's heartbeats show it
+                    if gcs.mode() is Mode.LAND:
+                        break
+                    await asyncio.to_thread(gcs.wait_for, "HEARTBEAT", 2.0)
+                assert gcs.mode() is Mode.LAND
             stats = running.stop()["uav0"]
-        assert stats.operator_mode_changes == 3  # the companion's RTL is not the operator's
+        # Hold, Position, Return, Land; the companion's RTL is not the operator's.
+        assert stats.operator_mode_changes == 4
         assert stats.foreign_commands == {77: 1}
 
     asyncio.run(main())

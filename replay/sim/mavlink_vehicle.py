@@ -391,6 +391,7 @@ class MavlinkVehicle:
             self.gcs_link.send(self._heartbeat_message().pack(self._gcs_mav))
             next_due = self._gcs_next_hb + 1.0
             self._gcs_next_hb = next_due if next_due > link_now else link_now + 1.0
+
     def _check_fence(self, link_now: float) -> None:
         """PX4's GF_ACTION 2: hold on entering a breach in the air."""
         m = self.model
