@@ -3,6 +3,8 @@
 YAML or JSON with the same structure; unknown keys are errors, and every error
 is one line naming the field (a :class:`planner.fields.ScenarioError`, exit
 code 2 on the command line). Relative paths are relative to the config file.
+The agent never arms by itself: it takes off on the operator's go (`skein ctl go`,
+relayed by the leader as a FlightOrder), so the former ``takeoff`` key is an error.
 
     uav_id: uav1                          # this UAV (a scenario vehicle id)
     scenario: paper-2d.yaml               # map, vehicle limits, dt / horizon / budget
@@ -13,7 +15,6 @@ code 2 on the command line). Relative paths are relative to the config file.
     recording: out/uav1.mcap              # optional: record every solve (MCAP); never
                                           # overwritten: a restart writes uav1-1.mcap
     time_scale: 1.0                       # optional: the vehicle runs this much faster
-    takeoff: true                         # optional: arm and take off at start
     # optional tuning, defaults shown:
     takeoff_altitude_m: null              # null: 2D the scenario's cruise_altitude_m,
                                           # 3D the autopilot's MIS_TAKEOFF_ALT
@@ -39,7 +40,6 @@ from typing import Any
 from planner.fields import (
     Fields,
     ScenarioError,
-    as_bool,
     as_float,
     as_str,
     describe,
@@ -53,6 +53,7 @@ MIN_SETPOINT_RATE_HZ = 10.0
 MIN_STATE_RATE_HZ = 5.0
 MAX_RATE_HZ = 200.0
 MAX_TIME_SCALE = 100.0
+REMOVED_TAKEOFF = "removed; the agent takes off on the operator's go (skein ctl go)"
 
 
 class AgentConfigError(ScenarioError):
@@ -77,7 +78,6 @@ class AgentConfig:
     """Assignments are followed only from this leader id (agent.trust)."""
     recording: Path | None = None
     time_scale: float = 1.0
-    takeoff: bool = True
     takeoff_altitude_m: float | None = None
     budget_s: float | None = None
     setpoint_rate_hz: float = 20.0
@@ -177,7 +177,8 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     recording = top.get("recording", _optional(_path(base_dir)), None)
     time_scale = _in_range(positive(top.get("time_scale", as_float, 1.0), "time_scale"),
                            "time_scale", 1e-3, MAX_TIME_SCALE)
-    takeoff = top.get("takeoff", as_bool, True)
+    if top.has("takeoff"):
+        raise AgentConfigError("takeoff", REMOVED_TAKEOFF)
     takeoff_alt = top.get("takeoff_altitude_m", _optional(as_float), None)
     if takeoff_alt is not None:
         _in_range(takeoff_alt, "takeoff_altitude_m", 0.5, 500.0)
@@ -199,7 +200,7 @@ def _config(data: object, base_dir: Path, uav_id: str | None,
     top.done()
     return AgentConfig(
         uav_id=str(file_uav), scenario=scenario, mavlink_url=str(url), zenoh=zenoh, swarm=swarm,
-        leader_id=leader_id, recording=recording, time_scale=time_scale, takeoff=takeoff,
+        leader_id=leader_id, recording=recording, time_scale=time_scale,
         takeoff_altitude_m=takeoff_alt, budget_s=budget_s, setpoint_rate_hz=sp_rate,
         state_rate_hz=st_rate, link_timeout_s=link_timeout, connect_timeout_s=connect_timeout,
         recording_max_file_mb=max_file_mb, start_tolerance_m=start_tolerance,

@@ -2,7 +2,11 @@
 
 Rules (notes in the live protocol): an assignment older than the epoch flown is
 ignored, the same epoch re-sent is a no-op, a newer one replaces the route with
-its waypoints minus those this UAV has already visited (in any epoch). A visit
+its waypoints minus those this UAV has already visited (in any epoch) and minus every
+waypoint known visited by anyone (the caller's `known`: the assignment's `known_visits`
+and the agent's :class:`agent.visit_book.VisitBook`), so that an agent restarted
+mid-mission that hears the current epoch never flies a visited waypoint again; a visit
+learned later takes its waypoint off the route too (`drop_visited`). A visit
 is the offline mission's test (:func:`planner.navigator.visit_reached`, which
 :meth:`planner.navigator.Navigator.check_visit` uses): the next waypoint within ε
 (∞-norm) plus :data:`planner.navigator.VISIT_SLACK_M`.
@@ -10,7 +14,7 @@ is the offline mission's test (:func:`planner.navigator.visit_reached`, which
 
 from __future__ import annotations
 
-from collections.abc import Mapping
+from collections.abc import Collection, Mapping
 from dataclasses import dataclass
 from enum import Enum
 
@@ -77,8 +81,9 @@ class RouteState:
     def position(self, waypoint_id: str) -> np.ndarray:
         return self._positions[waypoint_id]
 
-    def apply(self, assignment: Assignment) -> Decision:
-        """Take an assignment by the epoch rules; say what happened."""
+    def apply(self, assignment: Assignment, known: Collection[str] = ()) -> Decision:
+        """Take an assignment by the epoch rules; say what happened. `known`: waypoints
+        known visited by anyone, left out of a new route."""
         if assignment.uav_id != self.uav_id:
             return Decision(AssignmentOutcome.REFUSED, f"for {assignment.uav_id}")
         if self.has_assignment and assignment.mission_epoch < self.epoch:
@@ -95,9 +100,17 @@ class RouteState:
         self.epoch = assignment.mission_epoch
         self.command = assignment.command
         self.assigned = assignment.waypoint_ids
-        done = set(self._visited)
+        done = set(self._visited).union(known)
         self._remaining = [w for w in self.assigned if w not in done]
         return Decision(AssignmentOutcome.ACCEPTED)
+
+    def drop_visited(self, known: Collection[str]) -> list[str]:
+        """Take the waypoints in `known` (visited by someone) off the route; the ones
+        dropped, in route order."""
+        dropped = [w for w in self._remaining if w in known]
+        if dropped:
+            self._remaining = [w for w in self._remaining if w not in known]
+        return dropped
 
     def check_visits(self, position: ArrayLike) -> list[str]:
         """Pop and return the waypoints reached at `position`, in route order."""

@@ -6,6 +6,11 @@ must name that UAV (`key_mismatch`); with mTLS and the access control of comms.a
 a UAV's certificate may write its keys and only the leader's the leader's. What a
 message may *claim* is checked here:
 
+- flight orders only from the configured leader id, for this UAV, their order_seq and
+  release_seq within `TrustLimits.epoch_window` of the last applied and never above
+  `EPOCH_LIMIT`, their stamp not from the future (`check_flight_order`; the order of
+  sequence numbers, equal a re-send and lower refused as `order_seq_old`, is
+  agent.agent_core's);
 - assignments only from the configured leader id (`check_assignment`); a new epoch
   only within `TrustLimits.epoch_window` of the one flown, and never above `EPOCH_LIMIT`
   (an epoch never overflows the schema's int64: `next_epoch`);
@@ -38,7 +43,7 @@ from typing import Any, TypeVar
 import numpy as np
 from numpy.typing import ArrayLike
 
-from comms.messages import Assignment, ObstacleDiscovered
+from comms.messages import Assignment, FlightOrder, ObstacleDiscovered
 
 _log = logging.getLogger(__name__)
 
@@ -53,7 +58,10 @@ T = TypeVar("T")
 class Rejection(StrEnum):
     """Why a well-formed message was refused."""
 
-    NOT_LEADER = "not_leader"  # an assignment whose leader_id is not the configured one
+    NOT_LEADER = "not_leader"  # an assignment or order whose leader_id is not the configured one
+    NOT_FOR_THIS_UAV = "not_for_this_uav"  # a flight order naming another UAV
+    ORDER_SEQ_OLD = "order_seq_old"  # a flight order older than the one applied
+    ORDER_SEQ_OUT_OF_WINDOW = "order_seq_out_of_window"  # order_seq / release_seq too far ahead
     EPOCH_OUT_OF_WINDOW = "epoch_out_of_window"  # epoch too far ahead, or above EPOCH_LIMIT
     FUTURE_STAMP = "future_stamp"  # stamped further in the future than the clock skew
     VISIT_NOT_HELD = "visit_not_held"  # a visit of a waypoint its UAV did not hold
@@ -163,10 +171,31 @@ def prescreen(document: Mapping[str, Any], now_ns: int, *, leader_id: str | None
     epoch = document.get("mission_epoch")
     if type(epoch) is int and check_epoch(epoch, current_epoch, limits) is not None:
         return Rejection.EPOCH_OUT_OF_WINDOW
-    if leader_id is not None and document.get("schema") == Assignment.SCHEMA_NAME and \
+    if leader_id is not None and document.get("schema") in _LEADER_SCHEMAS and \
             document.get("leader_id") != leader_id:
         return Rejection.NOT_LEADER
     return None
+
+
+_LEADER_SCHEMAS = frozenset({Assignment.SCHEMA_NAME, FlightOrder.SCHEMA_NAME})
+
+
+def check_flight_order(order: FlightOrder, *, leader_id: str, uav_id: str,
+                       current_seq: int | None, now_ns: int,
+                       limits: TrustLimits = DEFAULT_LIMITS) -> Rejection | None:
+    """A flight order an agent may apply: from the configured leader, for this UAV, its
+    order_seq within the window above the last applied (`current_seq`, None before any)
+    and its release_seq within the limit, not from the future. Whether its order_seq is
+    above the last applied is the caller's (a re-send is not a refusal)."""
+    if order.leader_id != leader_id:
+        return Rejection.NOT_LEADER
+    if order.uav_id != uav_id:
+        return Rejection.NOT_FOR_THIS_UAV
+    seq = order.order_seq
+    if not (0 <= seq <= EPOCH_LIMIT and 0 <= order.release_seq <= EPOCH_LIMIT) or \
+            (current_seq is not None and seq > current_seq + limits.epoch_window):
+        return Rejection.ORDER_SEQ_OUT_OF_WINDOW
+    return check_stamp(order.stamp_ns, now_ns, limits)
 
 
 def check_assignment(assignment: Assignment, *, leader_id: str, current_epoch: int | None,
@@ -365,6 +394,7 @@ __all__ = [
     "TrustLimits",
     "check_assignment",
     "check_epoch",
+    "check_flight_order",
     "check_obstacle",
     "check_obstacle_bounds",
     "check_stamp",

@@ -5,13 +5,16 @@ task lives exactly as long as the agent, the first failure cancels the rest):
 
 - control (``setpoint_rate_hz``, ≥ 10 Hz): the only task that commands the
   vehicle. Brings it up (reads its global origin and maps its local frame to the
-  scenario's, :mod:`agent.frame_map`; checks it stands at its start; uploads its
-  fence, :mod:`agent.geofence`; arm, take off, offboard; or refuses to, staying idle
-  with why in its log and status), then at every tick: watches
-  the MAVLink link and the flight mode, detects waypoint visits and unknown
+  scenario's, :mod:`agent.frame_map`; on the ground checks it stands at its start and
+  uploads its fence, :mod:`agent.geofence`, then reports READY; or refuses to, staying
+  idle with why in its log and status), then at every tick does what the core decides
+  from the leader's FlightOrder and the vehicle (the operator's lifecycle and hand-over
+  rules are :mod:`agent.agent_core`'s): arm and take off on the operator's go, enter
+  offboard, land or return to launch, or leave the vehicle to the operator; in offboard
+  it watches the MAVLink link and the flight mode, detects waypoint visits and unknown
   obstacles within the sensor range, and sends the velocity setpoint: the latest
   plan's velocity at that instant (:mod:`agent.setpoint_stream`), or zero when
-  holding. Solves never delay it: they run in the planning worker's thread.
+  holding or paused. Solves never delay it: they run in the planning worker's thread.
 - planning (every Δt, or at once after a new assignment or obstacle): one step
   of the receding-horizon MILP (:class:`agent.planning_worker.PlanningWorker`)
   under the step's budget, deconflicted against the other UAVs' latest plans;
@@ -76,6 +79,7 @@ from comms.keys import KeyKind
 from comms.messages import (
     AgentMode,
     Assignment,
+    FlightOrder,
     Message,
     ObstacleDiscovered,
     PlannedHorizon,
@@ -217,6 +221,7 @@ class UavAgent:
                     current_epoch=self._current_epoch)
                 session.announce_uav(self.uav_id)
                 self._subscribe(session)
+                self.core.listening(loop.time())
                 vehicle = MavsdkVehicle(self.config.mavlink_url, self.limits,
                                         connect_timeout_s=self.config.connect_timeout_s)
                 async with vehicle:
@@ -294,6 +299,7 @@ class UavAgent:
     def _subscribe(self, session: SwarmSession) -> None:
         keys, safe = session.keys, self.core.rejections  # no message can end the agent
         session.subscribe(keys.assignment(self.uav_id), guarded(self._on_assignment, safe))
+        session.subscribe(keys.flight_order(self.uav_id), guarded(self._on_flight_order, safe))
         session.subscribe(keys.obstacle_map(), guarded(self._on_obstacle, safe))
         session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), guarded(self._on_obstacle, safe))
         session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), guarded(self._on_plan, safe))
@@ -314,6 +320,10 @@ class UavAgent:
     def _on_assignment(self, rx: Received) -> None:
         if isinstance(rx.message, Assignment):
             self._do(self.core.on_assignment(rx.message, self._now(), time.time_ns()), rx)
+
+    def _on_flight_order(self, rx: Received) -> None:
+        if isinstance(rx.message, FlightOrder):
+            self._do(self.core.on_flight_order(rx.message, self._now(), time.time_ns()), rx)
 
     def _on_obstacle(self, rx: Received) -> None:
         if isinstance(rx.message, ObstacleDiscovered):
@@ -357,33 +367,20 @@ class UavAgent:
             await asyncio.sleep(max(0.0, delay))
 
     async def _bring_up(self) -> None:
+        """First telemetry, frames, and on the ground the pre-arm checks; never arms (the
+        control ticks take off on the operator's go)."""
         vehicle = self._vehicle()
         core = self.core
-        tel = await vehicle.wait_for(
+        await vehicle.wait_for(
             lambda t: t.position_enu_m is not None and t.in_air is not None
             and t.armed is not None, self.config.connect_timeout_s, "first telemetry")
         why = await self._align_frames()
         if why is not None:
             self._do(core.refuse(why))
             return
-        tel = vehicle.telemetry
-        how = core.bring_up(tel, self.config.takeoff)
-        if how is BringUp.TAKE_OFF:
+        if core.bring_up(vehicle.telemetry, self._now()) is BringUp.ON_GROUND:
             why = await self._pre_arm_checks()
-            if why is not None:
-                self._do(core.refuse(why))
-                return
-            ground_up = tel.position_enu_m[2] if tel.position_enu_m is not None else 0.0
-            await vehicle.arm()
-            altitude = await vehicle.takeoff(altitude_m=self._takeoff_altitude_m())
-            core.hold_up_m = ground_up + altitude
-        elif how is BringUp.WAIT:
-            while not vehicle.telemetry.in_air:
-                await asyncio.sleep(0.1)
-        if core.hold_up_m is None:
-            position = vehicle.telemetry.position_enu_m
-            core.hold_up_m = position[2] if position is not None else None
-        await self._start_offboard()
+            self._do(core.refuse(why) if why is not None else core.checked(self._now()))
 
     async def _align_frames(self) -> str | None:
         """Read the autopilot's global origin and map its local frame to the scenario's
@@ -428,10 +425,42 @@ class UavAgent:
                       len(areas))
         return None
 
+    async def _take_off(self) -> None:
+        """Arm and take off (the core's TAKE_OFF, on the operator's go); the control loop
+        waits meanwhile (the watchdog knows)."""
+        vehicle = self._vehicle()
+        core = self.core
+        self._bringing_up = True
+        try:
+            position = vehicle.telemetry.position_enu_m
+            ground_up = position[2] if position is not None else 0.0
+            await vehicle.arm()
+            altitude = await vehicle.takeoff(altitude_m=self._takeoff_altitude_m())
+        except VehicleError as exc:
+            self._do(core.takeoff_failed(str(exc), vehicle.telemetry, self._now()))
+            return
+        finally:
+            self._bringing_up = False
+        self._do(core.took_off(self._now(), ground_up + altitude))
+
     async def _start_offboard(self) -> None:
         vehicle = self._vehicle()
+        if self.core.hold_up_m is None:
+            position = vehicle.telemetry.position_enu_m
+            self.core.hold_up_m = position[2] if position is not None else None
         await vehicle.start_offboard(self.core.hold_setpoint(vehicle.telemetry))
         self._do(self.core.offboard_started(self._now()))
+
+    async def _return_to_launch(self) -> None:
+        """Command return to launch (the adapter's `return_to_launch`; MAVSDK's action
+        directly while the adapter has none)."""
+        vehicle = self._vehicle()
+        method = getattr(vehicle, "return_to_launch", None)
+        if method is not None:
+            await method()
+            return
+        action = vehicle._require(vehicle._action)
+        await vehicle._act("return to launch", action.return_to_launch)
 
     async def _control_tick(self, now: float) -> None:
         vehicle = self._vehicle()
@@ -451,6 +480,8 @@ class UavAgent:
                 await self._start_offboard()
             except VehicleError as exc:
                 core.recovery_failed(str(exc))
+        elif control.action is Action.TAKE_OFF:
+            await self._take_off()
         elif control.action is Action.LAND:
             try:
                 await self._vehicle().land(wait=False)
@@ -458,6 +489,13 @@ class UavAgent:
                 self._do(core.land_refused(str(exc)))
                 return
             core.landing()
+        elif control.action is Action.RTL:
+            try:
+                await self._return_to_launch()
+            except VehicleError as exc:
+                self._do(core.land_refused(str(exc)))
+                return
+            core.returning()
 
     async def _send(self, setpoint: Vector3, now: float) -> None:
         try:

@@ -148,6 +148,10 @@ class VehicleTelemetry:
     connected: bool = False
     stamp_s: float | None = None
     foreign_commands: Mapping[int, int] = field(default_factory=dict)
+    battery_remaining: float | None = None
+    """Charge left, fraction 0..1 (BATTERY_STATUS); None: unknown."""
+    battery_time_left_s: float | None = None
+    """The autopilot's estimate of the flight time left [s]; None: unknown."""
 
 
 @dataclass(frozen=True)

@@ -1,8 +1,11 @@
 """Real parts for the agent's integration tests: a simulated vehicle on a free UDP port,
 MAVSDK over real UDP (optionally through a relay the test can cut), a zenoh loopback
-hub acting as the leader, and the agent running as a task of the test's event loop;
-and `RelayedSwarm`, the whole local swarm (agent.cli.swarm) with a cuttable relay between
-every vehicle and its agent."""
+hub acting as the leader (assignments, and the FlightOrders of `OrderSender`: the
+operator's go once the agent is ready, unless told not to), and the agent running as a
+task of the test's event loop; `ground_station_mode`, a mode change sent to the vehicle
+over MAVLink as a ground station would (system 255); and `RelayedSwarm`, the whole
+local swarm (agent.cli.swarm) with a cuttable relay between every vehicle and its
+agent."""
 
 from __future__ import annotations
 
@@ -23,10 +26,19 @@ from agent.agent_config import AgentConfig
 from agent.cli.swarm import LocalSwarm, SwarmOptions
 from agent.uav_agent import UavAgent
 from comms.config import free_local_port, loopback_settings
-from comms.messages import AssignedWaypoint, Assignment, Command, Message
+from comms.messages import (
+    AgentMode,
+    AssignedWaypoint,
+    Assignment,
+    Command,
+    FlightOrder,
+    FlightPhase,
+    Message,
+)
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
 from replay.sim.fleet import RunningVehicles, VehicleSpec, start_vehicles, vehicle_specs
+from replay.sim.autopilot import Mode
 from replay.sim.mavlink_vehicle import MavlinkVehicle
 
 SWARM = "agenttest"
@@ -67,8 +79,7 @@ def write_agent_config(directory: Path, scenario_path: Path, mavlink_port: int, 
     config.write_text(json.dumps({
         "uav_id": "uav1", "scenario": scenario_path.name,
         "mavlink_url": f"udpin://127.0.0.1:{mavlink_port}",
-        "zenoh": loopback_settings(hub_port, hub=False), "swarm": SWARM, "takeoff": True,
-        **settings,
+        "zenoh": loopback_settings(hub_port, hub=False), "swarm": SWARM, **settings,
     }))
     return config
 
@@ -137,6 +148,86 @@ class UdpRelay:
         self._mavsdk_side.close()
 
 
+ORDER_PERIOD_S = 1.0
+"""The leader re-sends every standing FlightOrder this often [s]."""
+
+
+class OrderSender:
+    """Plays the leader's FlightOrders to one UAV: the standing order re-sent every
+    `ORDER_PERIOD_S`, each change under a higher order_seq (a release also counts one
+    more in release_seq)."""
+
+    def __init__(self, session: SwarmSession, uav_id: str, leader_id: str = "leader") -> None:
+        self.session = session
+        self.uav_id = uav_id
+        self.leader_id = leader_id
+        self.order_seq = 0
+        self.release_seq = 0
+        self.phase: FlightPhase | None = None
+        self.sent: list[tuple[float, FlightOrder]] = []
+        """Every change, with its time.monotonic()."""
+        self._tasks: list[asyncio.Task[None]] = []
+
+    def current(self) -> FlightOrder:
+        assert self.phase is not None
+        return FlightOrder(leader_id=self.leader_id, uav_id=self.uav_id,
+                           order_seq=self.order_seq, phase=self.phase,
+                           release_seq=self.release_seq, stamp_ns=time.time_ns())
+
+    def set(self, phase: FlightPhase, *, release: bool = False) -> FlightOrder:
+        """A new order, published at once and then re-sent."""
+        self.order_seq += 1
+        self.release_seq += int(release)
+        self.phase = phase
+        order = self.current()
+        self.sent.append((time.monotonic(), order))
+        self.session.publish(order)
+        if not any(t.get_name() == "orders-resend" for t in self._tasks if not t.done()):
+            self._tasks.append(asyncio.create_task(self._resend(), name="orders-resend"))
+        return order
+
+    def release(self) -> FlightOrder:
+        """The operator hands the UAV back (the phase stays)."""
+        assert self.phase is not None
+        return self.set(self.phase, release=True)
+
+    async def _resend(self) -> None:
+        while True:
+            await asyncio.sleep(ORDER_PERIOD_S)
+            self.session.publish(self.current())
+
+    def go_when(self, ready: Callable[[], bool]) -> None:
+        """The operator's go (FLY) once `ready()` (the agent reports READY)."""
+        async def wait() -> None:
+            while not ready():
+                await asyncio.sleep(0.05)
+            self.set(FlightPhase.FLY)
+
+        self._tasks.append(asyncio.create_task(wait(), name="orders-go"))
+
+    async def close(self) -> None:
+        for task in self._tasks:
+            task.cancel()
+        await asyncio.gather(*self._tasks, return_exceptions=True)
+        self._tasks = []
+
+
+def ground_station_mode(sim: MavlinkVehicle, mode: Mode, system_id: int = 255) -> None:
+    """Change the simulated vehicle's flight mode as a ground station would: a MAVLink
+    COMMAND_LONG DO_SET_MODE from `system_id` (255: QGroundControl's), sent over UDP to
+    the vehicle's own socket (its ack goes to the agent's MAVSDK, its peer)."""
+    from pymavlink.dialects.v20 import common as mavlink
+
+    mav = mavlink.MAVLink(None, srcSystem=system_id, srcComponent=190)
+    main, sub = mode.value
+    msg = mav.command_long_encode(sim.system_id, sim.component_id,
+                                  mavlink.MAV_CMD_DO_SET_MODE, 0,
+                                  mavlink.MAV_MODE_FLAG_CUSTOM_MODE_ENABLED, main, sub,
+                                  0, 0, 0, 0)
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        s.sendto(msg.pack(mav), sim.link.local_address)
+
+
 @dataclass
 class Flight:
     """A running agent with its vehicle and a leader-side session."""
@@ -147,6 +238,7 @@ class Flight:
     running: RunningVehicles
     relay: UdpRelay | None
     config: AgentConfig
+    orders: OrderSender
     stop: asyncio.Event = field(default_factory=asyncio.Event)
     task: asyncio.Task[None] | None = None
     received: dict[str, list[tuple[float, Message]]] = field(default_factory=dict)
@@ -161,6 +253,10 @@ class Flight:
         if self.task is not None:
             with contextlib.suppress(asyncio.CancelledError):
                 await asyncio.wait_for(self.task, 15.0)
+
+    def go_when_ready(self) -> None:
+        """The operator's go once the (current) agent reports READY."""
+        self.orders.go_when(lambda: self.agent.mode is AgentMode.READY)
 
     async def wait_holding(self, timeout_s: float = 30.0) -> None:
         """Until the agent holds in offboard (it fails the test if the agent died)."""
@@ -220,10 +316,12 @@ async def eventually(check: Callable[[], bool], timeout_s: float, what: str,
 async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = False,
                  uav_id: str = "uav1",
                  vehicle: Callable[[VehicleSpec], VehicleSpec] | None = None,
-                 wait_holding: bool = True, **config: Any) -> AsyncIterator[Flight]:
+                 wait_holding: bool = True, go: bool = True,
+                 **config: Any) -> AsyncIterator[Flight]:
     """Start a vehicle (optionally behind a relay; `vehicle` may change its spec), a leader
-    session and the agent; wait until the agent holds in offboard (unless not
-    `wait_holding`); stop everything on exit."""
+    session and the agent; with `go`, give the operator's go (a FLY order) once the agent
+    is READY and wait until it holds in offboard (unless not `wait_holding`); stop
+    everything on exit."""
     scenario_path = write_scenario(directory)
     scenario = load_scenario(scenario_path)
     mavsdk_port = free_udp_port()
@@ -241,7 +339,8 @@ async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = Fals
                       time_scale=time_scale, **config)
     with start_vehicles([spec], time_scale=time_scale) as running, \
             SwarmSession.open(loopback_settings(hub, hub=True), SWARM) as leader:
-        result = Flight(scenario, UavAgent(cfg, scenario), leader, running, the_relay, cfg)
+        result = Flight(scenario, UavAgent(cfg, scenario), leader, running, the_relay, cfg,
+                        OrderSender(leader, uav_id))
         loop = asyncio.get_running_loop()
 
         def keep(rx: Received) -> None:
@@ -251,10 +350,13 @@ async def flight(directory: Path, *, time_scale: float = 5.0, relay: bool = Fals
         leader.subscribe(leader.keys.all_of_uav(uav_id), keep)
         result.start_agent()
         try:
-            if wait_holding:
-                await result.wait_holding()
+            if go:
+                result.go_when_ready()
+                if wait_holding:
+                    await result.wait_holding()
             yield result
         finally:
+            await result.orders.close()
             await result.stop_agent()
             if the_relay is not None:
                 the_relay.close()
@@ -294,12 +396,15 @@ def run(body: Callable[[], Any], timeout_s: float = 90.0) -> Any:
 __all__ = [
     "ALTITUDE_2D_M",
     "SWARM",
+    "ORDER_PERIOD_S",
     "Flight",
+    "OrderSender",
     "RelayedSwarm",
     "UdpRelay",
     "eventually",
     "flight",
     "free_udp_port",
+    "ground_station_mode",
     "run",
     "write_scenario",
 ]

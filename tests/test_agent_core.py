@@ -12,7 +12,9 @@ import numpy as np
 import pytest
 
 from agent.agent_core import (
+    LINK_SETTLE_S,
     OFFBOARD_GRACE_S,
+    ORDER_LISTEN_S,
     RECOVERY_RETRY_S,
     STALL_STEPS,
     Action,
@@ -61,9 +63,11 @@ def _core(scenario: Scenario) -> AgentCore:
 
 
 def _tel(position: tuple[float, float, float] = (0.0, 0.0, 3.0), *,
-         mode: str = "OFFBOARD", in_air: bool = True) -> VehicleTelemetry:
+         mode: str = "OFFBOARD", in_air: bool = True,
+         armed: bool | None = None) -> VehicleTelemetry:
     return VehicleTelemetry(position_enu_m=position, velocity_enu_m_s=(0.0, 0.0, 0.0),
-                            armed=True, in_air=in_air, flight_mode=mode,
+                            armed=in_air if armed is None else armed, in_air=in_air,
+                            flight_mode=mode,
                             landed_state="IN_AIR" if in_air else "ON_GROUND", connected=True)
 
 
@@ -79,7 +83,7 @@ def _assignment(epoch: int, ids: list[str], command: Command = Command.FLY,
 def _flying(scenario: Scenario, route: list[str] | None = None) -> AgentCore:
     """A core brought up in offboard at t = 0, flying `route` (wp1, wp2 by default)."""
     core = _core(scenario)
-    assert core.bring_up(_tel(), takeoff=True) is BringUp.TAKE_OVER
+    assert core.bring_up(_tel(), 0.0) is BringUp.IN_AIR
     core.hold_up_m = 3.0
     assert core.offboard_started(0.0).replan
     core.on_assignment(_assignment(1, route or ["wp1", "wp2"]), 0.0)
@@ -97,9 +101,12 @@ def _outcome(scenario: Scenario, job: PlanJob, solve_s: float = 0.05) -> PlanOut
 def test_bring_up_modes_and_holding_details(scenario: Scenario) -> None:
     core = _core(scenario)
     assert core.mode is AgentMode.STARTING
-    assert core.bring_up(_tel(in_air=False), takeoff=False) is BringUp.WAIT
-    assert core.mode is AgentMode.IDLE and "waiting for take-off" in core.detail
-    assert _core(scenario).bring_up(_tel(in_air=False), takeoff=True) is BringUp.TAKE_OFF
+    assert core.bring_up(_tel(in_air=False), 0.0) is BringUp.ON_GROUND
+    core.checked(0.5)  # listening for orders first
+    assert core.mode is AgentMode.STARTING and "listening" in core.detail
+    ready = core.control_tick(ORDER_LISTEN_S, 1, 0.0, _tel(in_air=False))
+    assert core.mode is AgentMode.READY and ready.out.status_now
+    assert ready.action is Action.NOTHING  # never arms by itself
     core.offboard_started(1.0)
     assert core.mode is AgentMode.HOLDING and core.detail == "no assignment: holding"
     out = core.on_assignment(_assignment(1, ["wp1"]), 1.5)
@@ -144,18 +151,20 @@ def test_link_loss_zeroes_the_setpoint_then_recovery_takes_over(scenario: Scenar
     assert core.counters.link_losses == 1  # one loss, however long
     job, _ = core.plan_job(0.2, 0.2, _tel(), busy=False, submitted_s=0.0)
     assert job is None  # no planning without a link
-    pilot = core.control_tick(0.25, 1, 0.0, _tel(mode="POSCTL"))
-    assert pilot.action is Action.NOTHING and "POSCTL: not taking over" in core.detail
-    assert any("link back" in line for _, line in pilot.out.log)
-    early = core.control_tick(0.25 + RECOVERY_RETRY_S / 2, 1, 0.0, _tel(mode="HOLD"))
-    assert early.action is Action.NOTHING  # one attempt per RECOVERY_RETRY_S
-    retry = core.control_tick(0.3 + RECOVERY_RETRY_S, 1, 0.0, _tel(mode="HOLD"))
+    back_at = 0.25
+    settling = core.control_tick(back_at, 1, 0.0, _tel(mode="HOLD"))
+    assert settling.action is Action.NOTHING  # the mode may still be the one before the loss
+    assert any("link back" in line for _, line in settling.out.log)
+    t = back_at + LINK_SETTLE_S
+    retry = core.control_tick(t, 1, 0.0, _tel(mode="HOLD"))
     assert retry.action is Action.RECOVER
     core.recovery_failed("denied")
     assert core.mode is AgentMode.FAILSAFE and "denied" in core.detail
-    again = core.control_tick(0.4 + 2 * RECOVERY_RETRY_S, 1, 0.0, _tel(mode="HOLD"))
+    early = core.control_tick(t + RECOVERY_RETRY_S / 2, 1, 0.0, _tel(mode="HOLD"))
+    assert early.action is Action.NOTHING  # one attempt per RECOVERY_RETRY_S
+    again = core.control_tick(t + RECOVERY_RETRY_S, 1, 0.0, _tel(mode="HOLD"))
     assert again.action is Action.RECOVER
-    back = core.offboard_started(3.0)
+    back = core.offboard_started(t + RECOVERY_RETRY_S + 0.1)
     assert back.replan and core.mode is AgentMode.FLYING and core.counters.recoveries == 1
 
 
@@ -168,14 +177,21 @@ def test_a_late_tick_does_not_read_the_link_as_lost(scenario: Scenario) -> None:
     assert core.mode is AgentMode.FAILSAFE  # the next tick looks again
 
 
-def test_leaving_offboard_is_a_failsafe_after_the_grace(scenario: Scenario) -> None:
+def test_leaving_offboard_after_the_grace_is_a_hand_over_or_the_agents_stall(
+        scenario: Scenario) -> None:
     core = _flying(scenario)
     inside = core.control_tick(OFFBOARD_GRACE_S / 2, 1, 0.0, _tel(mode="HOLD"))
     assert inside.action is Action.SEND and core.mode is AgentMode.FLYING
+    for k in range(round(OFFBOARD_GRACE_S * RATE_HZ) + 1):  # streaming: not the agent's drop
+        core.setpoint_sent(k / RATE_HZ)
     out = core.control_tick(OFFBOARD_GRACE_S + 0.1, 1, 0.0, _tel(mode="POSCTL"))
     assert out.action is Action.NOTHING and out.out.status_now
-    assert core.mode is AgentMode.FAILSAFE and "left offboard (mode POSCTL)" in core.detail
+    assert core.mode is AgentMode.OPERATOR and "autopilot in POSCTL" in core.detail
     assert not core.in_offboard
+    stalled = _flying(scenario)  # no setpoint sent since offboard began: its own stall
+    stalled.control_tick(OFFBOARD_GRACE_S + 0.1, 1, 0.0, _tel(mode="HOLD"))
+    assert stalled.mode is AgentMode.FAILSAFE
+    assert "left offboard (mode HOLD)" in stalled.detail
 
 
 def test_land_command_lands_then_landed(scenario: Scenario) -> None:

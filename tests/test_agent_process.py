@@ -24,6 +24,7 @@ from replay.sim.fleet import start_vehicles, vehicle_specs
 from tests.agent_harness import (
     ALTITUDE_2D_M,
     SWARM,
+    OrderSender,
     eventually,
     free_udp_port,
     run,
@@ -99,6 +100,11 @@ def test_agent_process_notifies_systemd_flies_and_stops_on_sigterm(tmp_path) -> 
             await eventually(lambda: "READY=1" in listener.lines() or proc.poll() is not None,
                              30.0, "READY=1")
             assert proc.poll() is None, (tmp_path / "agent.log").read_text()
+            orders = OrderSender(leader, "uav1")
+            orders.go_when(lambda: any(s.mode is AgentMode.READY for _, s in states))
+            await eventually(lambda: any(s.mode is AgentMode.READY for _, s in states), 15.0,
+                             "ready on the ground")
+            assert running.vehicles["uav1"].snapshot().armed is False  # not before the go
             await eventually(lambda: any(s.mode is AgentMode.HOLDING for _, s in states), 15.0,
                              "holding before any assignment")
             key = leader.keys.assignment("uav1")
@@ -113,6 +119,7 @@ def test_agent_process_notifies_systemd_flies_and_stops_on_sigterm(tmp_path) -> 
             cpu1, t1 = _cpu_s(proc.pid), time.monotonic()
             flying = [t for t, s in states if t >= loop.time() - (t1 - t0)]
             rate = (len(flying) - 1) / (flying[-1] - flying[0])
+            await orders.close()
         return {"cpu": (cpu1 - cpu0) / (t1 - t0), "rate": rate}
 
     with start_vehicles([spec], time_scale=TIME_SCALE) as running:
@@ -160,3 +167,8 @@ def test_bad_config_is_one_line_and_exit_2(tmp_path, capsys) -> None:
     assert main(["agent", "--config", str(config)]) == 2
     err = capsys.readouterr().err.strip()
     assert err.startswith("error: ") and "s.yaml: file not found" in err and "\n" not in err
+    config.write_text("uav_id: uav1\nscenario: s.yaml\nmavlink_url: udpin://127.0.0.1:1\n"
+                      "zenoh: {}\nswarm: s\ntakeoff: true\n")
+    assert main(["agent", "--config", str(config)]) == 2
+    assert capsys.readouterr().err.strip() == \
+        "error: takeoff: removed; the agent takes off on the operator's go (skein ctl go)"

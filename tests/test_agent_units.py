@@ -47,7 +47,7 @@ def test_config_defaults_and_relative_paths(tmp_path) -> None:
     c = config_from_dict(dict(GOOD, recording="rec/u.mcap"), base_dir=tmp_path)
     assert c.scenario == tmp_path / "s.yaml" and c.zenoh == tmp_path / "zenoh.json5"
     assert c.recording == tmp_path / "rec" / "u.mcap"
-    assert c.time_scale == 1.0 and c.takeoff is True and c.budget_s is None
+    assert c.time_scale == 1.0 and c.budget_s is None
     assert c.setpoint_rate_hz >= 10 and c.state_rate_hz >= 5
     inline = config_from_dict(dict(GOOD, zenoh={"mode": "peer"}), base_dir=tmp_path)
     assert inline.zenoh == {"mode": "peer"}
@@ -70,7 +70,8 @@ def test_config_overrides_from_the_command_line(tmp_path) -> None:
         ({"mavlink_url": "14540"}, "mavlink_url: must be a MAVSDK URL"),
         ({"time_scale": 0}, "time_scale: must be > 0"),
         ({"time_scale": "fast"}, "time_scale: must be a number"),
-        ({"takeoff": "yes"}, "takeoff: must be true or false"),
+        ({"takeoff": True}, "takeoff: removed; the agent takes off on the operator's go "
+                            "(skein ctl go)"),
         ({"zenoh": 5}, "zenoh: must be a zenoh config file path or a mapping"),
         ({"setpoint_rate_hz": 5}, "setpoint_rate_hz: must be in 10 .. 200"),
         ({"state_rate_hz": 2}, "state_rate_hz: must be in 5 .. 200"),

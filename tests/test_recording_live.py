@@ -42,6 +42,7 @@ from replay.solve_log import TOPIC_OBSTACLES, TOPIC_SOLVE
 from tests.agent_harness import (
     ALTITUDE_2D_M,
     SWARM,
+    OrderSender,
     eventually,
     flight,
     free_udp_port,
@@ -104,6 +105,8 @@ def _fly_and_kill(directory: Path) -> KilledFlight:
             leader.subscribe(leader.keys.uav_plan("uav1"), on_plan)
             leader.subscribe(leader.keys.uav_status("uav1"),
                              lambda rx: statuses.append(rx.message))
+            orders = OrderSender(leader, "uav1")  # the operator's go once it is ready
+            orders.go_when(lambda: any(s.mode is AgentMode.READY for s in statuses))
             await eventually(lambda: proc.poll() is not None
                              or any(s.mode is AgentMode.HOLDING for s in statuses),
                              30.0, "agent up and holding")
@@ -123,6 +126,7 @@ def _fly_and_kill(directory: Path) -> KilledFlight:
             assert proc.poll() is None, log_path.read_text()
             kill_ns = time.time_ns()
             proc.send_signal(signal.SIGKILL)
+            await orders.close()
             return kill_ns
 
     with start_vehicles([spec], time_scale=TIME_SCALE), log_path.open("w") as log:

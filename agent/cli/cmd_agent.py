@@ -16,7 +16,8 @@ EXIT_BAD_INPUT = 2
 def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--config", type=Path, required=True, metavar="FILE",
                    help="agent config file (YAML or JSON): uav_id, scenario, mavlink_url, "
-                        "zenoh, swarm, and optionally recording, time_scale, takeoff")
+                        "zenoh, swarm, and optionally recording, time_scale; the agent "
+                        "arms only on the operator's go (skein ctl go)")
     p.add_argument("--uav-id", metavar="ID",
                    help="this UAV's id, overriding the file's uav_id (systemd: the instance)")
     p.add_argument("--mavlink-url", metavar="URL",
