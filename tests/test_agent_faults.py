@@ -113,12 +113,15 @@ def test_a_restarted_agent_takes_over_the_vehicle_in_the_air(tmp_path) -> None:
                                  known_visits=group_visits([("uav1", "wp1")])))
             await f.send(WaypointVisited(uav_id="uav2", waypoint_id="wp3", mission_epoch=2,
                                          stamp_ns=time.time_ns(), position_enu_m=(15.0, 25.0)))
-            await eventually(lambda: agent.route.visited == ("wp2", "wp3"), 20.0, "route done")
+            # wp3, visited by uav2 meanwhile, is not flown again
+            await eventually(lambda: agent.route.visited == ("wp2",) and
+                             not agent.route.remaining, 20.0, "route done")
             assert f.sim.stats.failsafe_count == 0
             # its state carries every visit it knows of, for a leader restarted later
             await eventually(lambda: any(
                 isinstance(s, UavState) and set(visit_pairs(s.known_visits)) ==
-                {("uav1", "wp1"), ("uav2", "wp3"), ("uav1", "wp2"), ("uav1", "wp3")}
+                {("uav1", "wp1"), ("uav2", "wp3"), ("uav1", "wp2")}
                 for s in f.messages("state")), 2.0, "known visits published")
+            assert agent.route.visited == ("wp2",)
 
     run(body)
