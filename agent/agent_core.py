@@ -224,6 +224,7 @@ class Ctl(Enum):
     GROUND = "ground"  # READY on the ground
     TAKING_OFF = "taking_off"  # the runtime arms and takes off
     AIRBORNE = "airborne"  # in the air, the agent in command, not (yet) in offboard
+    # (mode TAKING_OFF after its take-off, STARTING when found in the air, else HOLDING)
     OFFBOARD = "offboard"  # streaming setpoints in offboard
     LANDING = "landing"  # land commanded by the agent
     RETURNING = "returning"  # return to launch commanded by the agent
@@ -372,6 +373,7 @@ class AgentCore:
         self._listen_until = ORDER_LISTEN_S
         self._handover_release: int | None = None
         """release_seq in force at the hand-over (None: no order heard yet)."""
+        self._airborne_mode = AgentMode.HOLDING
         self._any_mode = False
         """AIRBORNE after a release: enter offboard from whatever mode the autopilot is in."""
         self._airborne_since = -math.inf
@@ -433,6 +435,8 @@ class AgentCore:
             if self.stalled:
                 return AgentMode.STALLED
             return AgentMode.FLYING if self.route.flying else AgentMode.HOLDING
+        if self._ctl is Ctl.AIRBORNE:
+            return self._airborne_mode
         return _MODE_OF[self._ctl]
 
     @property
@@ -639,7 +643,8 @@ class AgentCore:
         control ticks decide whether to take over; on the ground, the pre-arm checks."""
         if tel.in_air:
             self._enter_airborne(now, any_mode=False, why="in the air at start: waiting "
-                                                          "for the leader's order")
+                                                          "for the leader's order",
+                                 mode=AgentMode.STARTING)
             return BringUp.IN_AIR
         self._detail = "pre-arm checks"
         return BringUp.ON_GROUND
@@ -678,7 +683,8 @@ class AgentCore:
         """The take-off ended at its altitude (`hold_up_m`: the 2D hold altitude)."""
         if hold_up_m is not None:
             self.hold_up_m = hold_up_m
-        self._enter_airborne(now, any_mode=False, why="took off")
+        self._enter_airborne(now, any_mode=False, why="took off: entering offboard",
+                             mode=AgentMode.TAKING_OFF)
         return Outbox(status_now=True)
 
     def takeoff_failed(self, why: str, tel: VehicleTelemetry, now: float) -> Outbox:
@@ -693,8 +699,10 @@ class AgentCore:
             out.say(logging.ERROR, f"{self.uav_id}: take-off failed: {why}")
         return out
 
-    def _enter_airborne(self, now: float, *, any_mode: bool, why: str) -> None:
+    def _enter_airborne(self, now: float, *, any_mode: bool, why: str,
+                        mode: AgentMode = AgentMode.HOLDING) -> None:
         self._ctl = Ctl.AIRBORNE
+        self._airborne_mode = mode
         self._any_mode = any_mode
         self._airborne_since = now
         self._next_recovery = -math.inf
@@ -1176,6 +1184,7 @@ class AgentCore:
         """The agent stops (the vehicle was told to hold if it was in offboard)."""
         if self.in_offboard and in_air:
             self._ctl = Ctl.AIRBORNE
+            self._airborne_mode = AgentMode.HOLDING
         self.in_offboard = False
         self._detail = "agent stopped"
 

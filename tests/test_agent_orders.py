@@ -196,7 +196,7 @@ def test_taken_off_the_agent_enters_offboard_and_holds_until_an_assignment(
     core.on_flight_order(_order(1, FlightPhase.FLY), 2.0, NOW_NS)
     _tick(core, 2.0, _tel(in_air=False))
     core.took_off(8.0, 3.0)
-    assert core.hold_up_m == 3.0 and core.mode is AgentMode.HOLDING
+    assert core.hold_up_m == 3.0 and core.mode is AgentMode.TAKING_OFF
     assert _tick(core, 8.05, _tel("TAKEOFF")).action is Action.NOTHING  # not holding yet
     assert _tick(core, 8.1, _tel("HOLD")).action is Action.RECOVER
     core.recovery_failed("DENIED")
@@ -272,7 +272,7 @@ def test_a_wait_order_in_the_air_leaves_the_vehicle_alone(scenario: Scenario) ->
     core.on_flight_order(_order(1, FlightPhase.WAIT), 0.5, NOW_NS)
     for t in (1.0, 3.0, 10.0):
         assert _tick(core, t, _tel("HOLD")).action is Action.NOTHING
-    assert core.mode is AgentMode.HOLDING and "leaving the vehicle alone" in core.detail
+    assert core.mode is AgentMode.STARTING and "leaving the vehicle alone" in core.detail
 
 
 # ---- hand-over against the agent's own stall ---------------------------------------------
