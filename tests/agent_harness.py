@@ -37,8 +37,8 @@ from comms.messages import (
 )
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
-from replay.sim.fleet import RunningVehicles, VehicleSpec, start_vehicles, vehicle_specs
 from replay.sim.autopilot import Mode
+from replay.sim.fleet import RunningVehicles, VehicleSpec, start_vehicles, vehicle_specs
 from replay.sim.mavlink_vehicle import MavlinkVehicle
 
 SWARM = "agenttest"
@@ -395,8 +395,8 @@ def run(body: Callable[[], Any], timeout_s: float = 90.0) -> Any:
 
 __all__ = [
     "ALTITUDE_2D_M",
-    "SWARM",
     "ORDER_PERIOD_S",
+    "SWARM",
     "Flight",
     "OrderSender",
     "RelayedSwarm",
