@@ -863,9 +863,13 @@ class AgentCore:
         if now < self._next_recovery or now - self._link_back_at < LINK_SETTLE_S:
             return
         self._next_recovery = now + RECOVERY_RETRY_S
-        if self._failsafe_from is Ctl.GROUND and not tel.in_air:
-            self._become_ready("", control.out)
-            self._ready_seq = self._ready_before_failsafe
+        if self._failsafe_from is Ctl.GROUND:
+            if tel.in_air:  # taken off by someone else while the link was down
+                self._hand_over(f"the vehicle took off without the agent: autopilot in "
+                                f"{tel.flight_mode}", control.out)
+            else:
+                self._become_ready("", control.out)
+                self._ready_seq = self._ready_before_failsafe
             return
         if not tel.in_air:
             self._hand_over("vehicle on the ground after a failsafe: not taking over",

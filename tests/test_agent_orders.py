@@ -450,3 +450,21 @@ def test_a_restarted_agent_never_reflies_a_visited_waypoint(scenario: Scenario) 
                                            stamp_ns=1, position_enu_m=WAYPOINTS["wp1"]), 0.5)
     assert heard.replan and other.route.remaining == ("wp3",)
     assert other.route.visited == ()  # not this UAV's visit
+
+
+def test_a_link_loss_on_the_ground_comes_back_ready_with_the_same_go_rule(
+        scenario: Scenario) -> None:
+    core = _ready(scenario, heard=_order(2, FlightPhase.FLY))
+    _tick(core, 2.95, _tel(in_air=False))
+    _tick(core, 3.0, _tel(in_air=False), link_age_s=1.5)
+    assert core.mode is AgentMode.FAILSAFE
+    _tick(core, 3.1, _tel(in_air=False))
+    _tick(core, 3.1 + LINK_SETTLE_S, _tel(in_air=False))
+    assert core.mode is AgentMode.READY
+    assert _tick(core, 6.0, _tel(in_air=False)).action is Action.NOTHING  # order 2: no go
+    flown = _ready(scenario)
+    _tick(flown, 2.95, _tel(in_air=False))
+    _tick(flown, 3.0, _tel(in_air=False), link_age_s=1.5)
+    _tick(flown, 3.1, _tel("HOLD"))
+    _tick(flown, 3.1 + LINK_SETTLE_S, _tel("HOLD"))  # someone took it off meanwhile
+    assert flown.mode is AgentMode.OPERATOR
