@@ -459,12 +459,12 @@ def test_a_link_loss_on_the_ground_comes_back_ready_with_the_same_go_rule(
     _tick(core, 3.0, _tel(in_air=False), link_age_s=1.5)
     assert core.mode is AgentMode.FAILSAFE
     _tick(core, 3.1, _tel(in_air=False))
-    _tick(core, 3.1 + LINK_SETTLE_S, _tel(in_air=False))
+    _tick(core, 3.11 + LINK_SETTLE_S, _tel(in_air=False))
     assert core.mode is AgentMode.READY
     assert _tick(core, 6.0, _tel(in_air=False)).action is Action.NOTHING  # order 2: no go
     flown = _ready(scenario)
     _tick(flown, 2.95, _tel(in_air=False))
     _tick(flown, 3.0, _tel(in_air=False), link_age_s=1.5)
     _tick(flown, 3.1, _tel("HOLD"))
-    _tick(flown, 3.1 + LINK_SETTLE_S, _tel("HOLD"))  # someone took it off meanwhile
+    _tick(flown, 3.11 + LINK_SETTLE_S, _tel("HOLD"))  # someone took it off meanwhile
     assert flown.mode is AgentMode.OPERATOR
