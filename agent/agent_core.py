@@ -789,15 +789,16 @@ class AgentCore:
         mode = tel.flight_mode
         if mode == "UNKNOWN":
             return
-        if not self._any_mode and mode not in HOLDING_MODES and \
-                now - self._airborne_since > OFFBOARD_GRACE_S:
-            self._hand_over(f"operator took over: autopilot in {mode}", control.out)
+        if not (self._any_mode or mode in HOLDING_MODES):
+            # not holding as the agent left it (or as its take-off ends): the operator's,
+            # once the take-off's own mode has had time to end
+            if mode != "TAKEOFF" and now - self._airborne_since > OFFBOARD_GRACE_S:
+                self._hand_over(f"operator took over: autopilot in {mode}", control.out)
             return
         phase = self.phase
         if phase in (FlightPhase.LAND, FlightPhase.RTL):
             self._command_auto(phase, now, control)
-        elif phase in (FlightPhase.FLY, FlightPhase.PAUSE) and \
-                (self._any_mode or mode in HOLDING_MODES) and now >= self._next_recovery:
+        elif phase in (FlightPhase.FLY, FlightPhase.PAUSE) and now >= self._next_recovery:
             self._next_recovery = now + RECOVERY_RETRY_S
             control.action = Action.RECOVER
         elif phase in (None, FlightPhase.WAIT):

@@ -468,3 +468,17 @@ def test_a_link_loss_on_the_ground_comes_back_ready_with_the_same_go_rule(
     _tick(flown, 3.1, _tel("HOLD"))
     _tick(flown, 3.11 + LINK_SETTLE_S, _tel("HOLD"))  # someone took it off meanwhile
     assert flown.mode is AgentMode.OPERATOR
+
+
+def test_a_restarted_agent_never_lands_a_vehicle_the_operator_flies(
+        scenario: Scenario) -> None:
+    core = _core(scenario)
+    core.bring_up(_tel("POSCTL"), 0.0)
+    core.on_flight_order(_order(3, FlightPhase.LAND), 0.2, NOW_NS)
+    for t in (0.3, 1.0, OFFBOARD_GRACE_S + 0.1):
+        assert _tick(core, t, _tel("POSCTL")).action is Action.NOTHING
+    assert core.mode is AgentMode.OPERATOR
+    holding = _core(scenario)
+    holding.bring_up(_tel("HOLD"), 0.0)
+    holding.on_flight_order(_order(3, FlightPhase.RTL), 0.2, NOW_NS)
+    assert _tick(holding, 0.3, _tel("HOLD")).action is Action.RTL
