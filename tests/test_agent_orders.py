@@ -482,3 +482,14 @@ def test_a_restarted_agent_never_lands_a_vehicle_the_operator_flies(
     holding.bring_up(_tel("HOLD"), 0.0)
     holding.on_flight_order(_order(3, FlightPhase.RTL), 0.2, NOW_NS)
     assert _tick(holding, 0.3, _tel("HOLD")).action is Action.RTL
+
+
+def test_the_prescreen_refuses_another_leaders_orders_before_decoding() -> None:
+    from agent.trust import EPOCH_LIMIT, Rejection, check_flight_order, prescreen
+
+    doc = {"schema": FlightOrder.SCHEMA_NAME, "leader_id": "rogue", "stamp_ns": NOW_NS}
+    assert prescreen(doc, NOW_NS, leader_id="leader") is Rejection.NOT_LEADER
+    assert prescreen({**doc, "leader_id": "leader"}, NOW_NS, leader_id="leader") is None
+    too_many = _order(1, FlightPhase.FLY, release=EPOCH_LIMIT + 1)
+    assert check_flight_order(too_many, leader_id="leader", uav_id="uav1", current_seq=None,
+                              now_ns=NOW_NS) is Rejection.ORDER_SEQ_OUT_OF_WINDOW
