@@ -107,11 +107,13 @@ def test_a_restarted_agent_takes_over_the_vehicle_in_the_air(tmp_path) -> None:
             assert f.sim.snapshot().mode is Mode.OFFBOARD
             assert agent.counters().plan_steps == 0 and agent.route.epoch == 0
             assert len(agent.known_visits) == 0  # a new process: it remembers nothing
-            # the leader re-sends the unvisited waypoints (its view: wp1 done) under a new
-            # epoch, with the visits it knows of; another UAV reports one of its own
-            await f.send(replace(f.assignment(2, ["wp2", "wp3"]),
+            # the leader re-sends the current epoch (the whole route) with the visits it
+            # knows of: wp1 is not flown again; another UAV reports one of its own
+            await f.send(replace(f.assignment(1, ["wp1", "wp2", "wp3"]),
                                  known_visits=group_visits([("uav1", "wp1")])))
-            await f.send(WaypointVisited(uav_id="uav2", waypoint_id="wp3", mission_epoch=2,
+            await eventually(lambda: agent.route.epoch == 1, 2.0, "epoch 1 heard")
+            assert agent.route.remaining == ("wp2", "wp3")
+            await f.send(WaypointVisited(uav_id="uav2", waypoint_id="wp3", mission_epoch=1,
                                          stamp_ns=time.time_ns(), position_enu_m=(15.0, 25.0)))
             # wp3, visited by uav2 meanwhile, is not flown again
             await eventually(lambda: agent.route.visited == ("wp2",) and
