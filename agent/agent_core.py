@@ -33,17 +33,18 @@ before the message changes anything.
   launch (LANDING / RETURNING), then LANDED once on the ground and disarmed (final for
   this run). WAIT: on the ground the agent stays READY; in the air it leaves the vehicle
   alone. On the ground, PAUSE, LAND and RTL change nothing.
-- Hand-over: when the autopilot leaves OFFBOARD (or the mode the agent commanded:
-  LAND, RTL; or holds after the agent's take-off) for a reason the agent did not cause
-  and cannot attribute to its own stall, the agent stops streaming and reports OPERATOR
-  (the detail names the autopilot's mode); it never commands the vehicle again by itself,
-  whatever the order says. A drop is the agent's own when its setpoint stream had a gap
-  longer than `STREAM_STALL_S` within the last `STALL_LOOKBACK_S`, or the MAVLink link
-  was lost in that time: that is FAILSAFE, recovered automatically (a vehicle holding,
-  HOLD or still OFFBOARD, is taken over again `LINK_SETTLE_S` after the link is back);
-  found in any other mode, or on the ground, after a failsafe, the vehicle is the
-  operator's (a hand-over). Anything else (RC or ground-station mode change, the
-  autopilot's own geofence or battery action) is a hand-over. The agent takes control
+- Hand-over: when the autopilot leaves OFFBOARD (or, after a land / return to launch
+  the agent commanded, LAND / RTL; after its take-off, HOLD) for a reason the agent did
+  not cause and cannot put down to its own stall, the agent stops streaming and reports
+  OPERATOR (the detail names the autopilot's mode); it never commands the vehicle again
+  by itself, whatever the order says. A drop is the agent's own when its setpoint stream
+  had a gap longer than `STREAM_STALL_S` within the last `STALL_LOOKBACK_S`, or the
+  MAVLink link was lost in that time: that is FAILSAFE, recovered automatically (a
+  vehicle holding, HOLD or still OFFBOARD, is taken over again, `LINK_SETTLE_S` after the
+  link is back); found in any other mode, or on the ground, after a failsafe, the
+  vehicle is the operator's (a hand-over; a link lost on the ground only: READY again,
+  the same go rule). Anything else (RC or ground-station mode change, the autopilot's
+  own geofence or battery action) is a hand-over. The agent takes control
   back only on an order whose ``release_seq`` is above the one in force at the hand-over:
   in the air it enters offboard again (from whatever mode) and flies its assignment, or
   follows the order (PAUSE, LAND, RTL); on the ground it becomes READY and needs a new go
