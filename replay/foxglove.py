@@ -11,8 +11,14 @@ validates against the vendored Foxglove JSON schema of its type (see
 - waypoints: `waypoints_entity` (`SpherePrimitive`s, optional labels);
 - a planned horizon: `horizon_entity` (`LinePrimitive` strip and knot spheres);
 - velocities or headings: `arrow_entity` (`ArrowPrimitive`);
-- vehicles: `frame_transform` / `frame_transforms` (frame `uav/<id>` in `map`) and
-  `poses_in_frame` (a flown or planned path).
+- vehicles: `frame_transform` / `frame_transforms` (frame `uav/<id>` in `map`),
+  `vehicles_entity` (a sphere and a label each) and `poses_in_frame` (a flown or planned
+  path); a flown trail: `trail_entity` (`LinePrimitive` strip);
+- a geodetic position (for the Map panel): `location_fix` (`foxglove.LocationFix`).
+
+The same builders serve the recordings (replay.solve_log, through replay.recorder) and
+the live view (replay.foxglove_live, through foxglove-sdk's WebSocket server, JSON
+encoding with these schemas).
 
 Entities go into a `scene_update`. Every number is checked finite: Foxglove's JSON
 cannot carry NaN, so a bad input fails here rather than in the viewer.
@@ -39,6 +45,7 @@ __all__ = [
     "FRAME_ID",
     "FRAME_TRANSFORM",
     "FRAME_TRANSFORMS",
+    "LOCATION_FIX",
     "POSES_IN_FRAME",
     "SCENE_UPDATE",
     "SCHEMA_NAMES",
@@ -52,6 +59,7 @@ __all__ = [
     "horizon_entity",
     "hull_mesh",
     "load_schema",
+    "location_fix",
     "polytope_entity",
     "poses_in_frame",
     "quaternion_x_to",
@@ -60,7 +68,9 @@ __all__ = [
     "scene_update",
     "schema_bytes",
     "timestamp",
+    "trail_entity",
     "vehicle_frame_id",
+    "vehicles_entity",
     "waypoints_entity",
 ]
 
@@ -71,7 +81,8 @@ SCENE_UPDATE = "foxglove.SceneUpdate"
 FRAME_TRANSFORM = "foxglove.FrameTransform"
 FRAME_TRANSFORMS = "foxglove.FrameTransforms"
 POSES_IN_FRAME = "foxglove.PosesInFrame"
-SCHEMA_NAMES = (SCENE_UPDATE, FRAME_TRANSFORM, FRAME_TRANSFORMS, POSES_IN_FRAME)
+LOCATION_FIX = "foxglove.LocationFix"
+SCHEMA_NAMES = (SCENE_UPDATE, FRAME_TRANSFORM, FRAME_TRANSFORMS, POSES_IN_FRAME, LOCATION_FIX)
 
 Color = tuple[float, float, float, float]
 
@@ -82,6 +93,9 @@ COLORS: dict[str, Color] = {
     "waypoint": (0.1, 0.7, 0.3, 0.9),
     "waypoint_visited": (0.55, 0.55, 0.55, 0.6),
     "horizon": (0.15, 0.45, 0.95, 1.0),
+    "trail": (0.95, 0.55, 0.1, 0.9),
+    "vehicle": (0.95, 0.95, 0.2, 1.0),
+    "discovered": (0.85, 0.2, 0.75, 0.6),
     "arrow": (0.95, 0.75, 0.1, 1.0),
     "label": (1.0, 1.0, 1.0, 1.0),
 }
@@ -587,3 +601,76 @@ def poses_in_frame(
         "frame_id": frame_id,
         "poses": [_pose(p, quaternion_yaw(y)) for p, y in zip(pts, yaws, strict=True)],
     }
+
+
+def vehicles_entity(
+    entity_id: str,
+    t_ns: int,
+    positions: ArrayLike,
+    labels: Sequence[str],
+    *,
+    diameter: float = 1.5,
+    color: Color = COLORS["vehicle"],
+    font_size: float = 14.0,
+    frame_id: str = FRAME_ID,
+) -> dict[str, Any]:
+    """Vehicles as spheres at their (K, 2 or 3) positions, each labelled (e.g. its id and
+    mode) just above it."""
+    pts = _points(positions, "vehicle positions")
+    if len(labels) != pts.shape[0]:
+        raise FoxgloveInputError(f"{len(labels)} labels for {pts.shape[0]} vehicles")
+    d = _positive(diameter, "diameter")
+    size = _positive(font_size, "font_size")
+    offset = np.array([0.0, 0.0, d])
+    return entity(
+        entity_id, t_ns, frame_id=frame_id,
+        spheres=[_sphere(p, d, color) for p in pts],
+        texts=[_text(p + offset, str(label), COLORS["label"], size)
+               for p, label in zip(pts, labels, strict=True)],
+    )
+
+
+def trail_entity(
+    entity_id: str,
+    t_ns: int,
+    points: ArrayLike,
+    *,
+    color: Color = COLORS["trail"],
+    thickness: float = 0.15,
+    frame_id: str = FRAME_ID,
+    metadata: Mapping[str, str] | None = None,
+) -> dict[str, Any]:
+    """A flown trail, (K, 2 or 3) positions oldest first, as a line strip."""
+    pts = _points(points, "trail points", min_count=1)
+    line = _line(pts, color, _positive(thickness, "thickness"), _LINE_STRIP)
+    return entity(entity_id, t_ns, frame_id=frame_id, metadata=metadata, lines=[line])
+
+
+def location_fix(
+    t_ns: int,
+    frame_id: str,
+    latitude_deg: float,
+    longitude_deg: float,
+    altitude_m: float,
+    *,
+    color: Color | None = None,
+) -> dict[str, Any]:
+    """A `foxglove.LocationFix` (WGS-84; altitude above the ellipsoid as the schema says:
+    the caller passes what it has, e.g. above mean sea level) without covariance."""
+    lat = float(_finite(latitude_deg, "latitude"))
+    lon = float(_finite(longitude_deg, "longitude"))
+    alt = float(_finite(altitude_m, "altitude"))
+    if not (-90.0 <= lat <= 90.0 and -180.0 <= lon <= 180.0):
+        raise FoxgloveInputError(f"latitude/longitude out of range: {lat}, {lon}")
+    fix: dict[str, Any] = {
+        "timestamp": timestamp(t_ns),
+        "frame_id": str(frame_id),
+        "latitude": lat,
+        "longitude": lon,
+        "altitude": alt,
+        "position_covariance": [0.0] * 9,
+        "position_covariance_type": 0,
+    }
+    if color is not None:
+        fix["color"] = _color(color)
+    return fix

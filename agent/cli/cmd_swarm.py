@@ -5,19 +5,15 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
-from typing import TYPE_CHECKING, TextIO
 
-if TYPE_CHECKING:
-    from agent.cli.swarm_monitor import SwarmMonitor
+from agent.cli.monitor_display import Display
 
 HELP = ("fly the whole swarm on this machine: the leader, one agent and one simulated vehicle "
         "per UAV as separate processes, over zenoh and MAVLink on loopback")
 
 REFRESH_S = 1.0
-PLAIN_PERIOD_S = 5.0
 EXIT_INCOMPLETE = 1
 EXIT_TERMINATED = 143
-_NOISE = ("Running HiGHS", "Includes third-party", "Copyright (c)")
 
 
 def add_arguments(p: argparse.ArgumentParser) -> None:
@@ -73,41 +69,6 @@ class LogTail:
         data = self._partial + data
         *complete, self._partial = data.split(b"\n")
         return [line.decode(errors="replace").rstrip() for line in complete]
-
-
-class Display:
-    """The live progress: a table redrawn in place on a terminal, else a line now and then
-    (and whenever the visited count or the epoch changes). Leader messages scroll above."""
-
-    def __init__(self, stream: TextIO, time_scale: float, *, tty: bool | None = None) -> None:
-        self.stream = stream
-        self.time_scale = time_scale
-        self.tty = stream.isatty() if tty is None else tty
-        self._drawn = 0
-        self._last_plain: tuple[float, int, int] | None = None
-
-    def update(self, monitor: SwarmMonitor, elapsed_s: float, messages: list[str]) -> None:
-        from agent.cli.swarm_monitor import render_line, render_status
-
-        messages = [m for m in messages if m and not m.startswith(_NOISE)]
-        if self.tty:
-            if self._drawn:
-                self.stream.write(f"\x1b[{self._drawn}F\x1b[J")
-            for m in messages:
-                self.stream.write(f"leader: {m}\n")
-            table = render_status(monitor, elapsed_s, self.time_scale)
-            self.stream.write("\n".join(table) + "\n")
-            self._drawn = len(table)
-        else:
-            for m in messages:
-                self.stream.write(f"leader: {m}\n")
-            key = (len(monitor.visited), monitor.epoch)
-            last = self._last_plain
-            if last is None or (last[1], last[2]) != key or \
-                    elapsed_s - last[0] >= PLAIN_PERIOD_S:
-                self._last_plain = (elapsed_s, *key)
-                self.stream.write(render_line(monitor, elapsed_s, self.time_scale) + "\n")
-        self.stream.flush()
 
 
 def run(args: argparse.Namespace) -> int:

@@ -26,6 +26,7 @@ COMMANDS: dict[str, str] = {
     "replay": "agent.cli.cmd_replay",
     "plot": "agent.cli.cmd_plot",
     "swarm": "agent.cli.cmd_swarm",
+    "monitor": "agent.cli.cmd_monitor",
     "import": "agent.cli.cmd_import",
     "export": "agent.cli.cmd_export",
 }
