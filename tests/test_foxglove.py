@@ -269,6 +269,26 @@ def test_timestamp_splits_nanoseconds(t: int) -> None:
     assert ts["sec"] * 1_000_000_000 + ts["nsec"] == t and 0 <= ts["nsec"] < 1_000_000_000
 
 
+def test_live_view_builders_vehicles_trails_and_fixes() -> None:
+    vehicles = fx.vehicles_entity("vehicles", T_NS, [[1, 2, 0], [3, 4, 5]],
+                                  ["a flying", "b paused"])
+    check(fx.SCENE_UPDATE, fx.scene_update([vehicles]))
+    assert [s["pose"]["position"]["z"] for s in vehicles["spheres"]] == [0.0, 5.0]
+    assert [x["text"] for x in vehicles["texts"]] == ["a flying", "b paused"]
+    trail = fx.trail_entity("trail/a", T_NS, [[0, 0], [1, 1], [2, 0]])
+    check(fx.SCENE_UPDATE, fx.scene_update([trail]))
+    assert len(trail["lines"][0]["points"]) == 3 and trail["lines"][0]["type"] == 0  # strip
+    fix = fx.location_fix(T_NS, "uav/a", 47.5, 8.25, 512.0, color=fx.COLORS["vehicle"])
+    check(fx.LOCATION_FIX, fix)
+    assert (fix["latitude"], fix["longitude"], fix["altitude"]) == (47.5, 8.25, 512.0)
+    with pytest.raises(fx.FoxgloveInputError, match="labels"):
+        fx.vehicles_entity("v", T_NS, [[0, 0]], [])
+    with pytest.raises(fx.FoxgloveInputError, match="out of range"):
+        fx.location_fix(T_NS, "f", 91.0, 0.0, 0.0)
+    with pytest.raises(fx.FoxgloveInputError, match="finite"):
+        fx.location_fix(T_NS, "f", 0.0, math.nan, 0.0)
+
+
 # ----------------------------------------------------------------------------- in a recording
 
 
@@ -279,6 +299,7 @@ def test_foxglove_channels_in_a_recording(tmp_path: Path) -> None:
         fx.register_channel(rec, "/tf", fx.FRAME_TRANSFORMS)
         fx.register_channel(rec, "/uav1/tf", fx.FRAME_TRANSFORM)
         fx.register_channel(rec, "/uav1/path", fx.POSES_IN_FRAME)
+        fx.register_channel(rec, "/uav1/fix", fx.LOCATION_FIX)
         for k in range(5):
             t = T_NS + k * 100_000_000
             pos = np.array([k, 0.5 * k, 10.0])
@@ -298,6 +319,7 @@ def test_foxglove_channels_in_a_recording(tmp_path: Path) -> None:
             rec.write("/uav1/tf", t, tf)
             rec.write("/tf", t, fx.frame_transforms([tf]))
             rec.write("/uav1/path", t, fx.poses_in_frame(t, [pos, pos + 1]))
+            rec.write("/uav1/fix", t, fx.location_fix(t, "uav/uav1", 47.0 + 1e-5 * k, 8.0, 500.0))
     with open(path, "rb") as f:
         s = make_reader(f).get_summary()
     assert s is not None
@@ -309,4 +331,4 @@ def test_foxglove_channels_in_a_recording(tmp_path: Path) -> None:
     for m in recording.messages():
         jsonschema.Draft202012Validator(schemas[m.schema_name]).validate(m.payload)
         count += 1
-    assert count == 20
+    assert count == 25
