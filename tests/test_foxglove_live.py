@@ -285,3 +285,21 @@ def test_the_scene_server_refuses_a_port_in_use() -> None:
             SceneServer(port=first.port)
     finally:
         first.close()
+
+
+def test_the_layout_file_is_the_generated_one_and_shows_every_scene_topic(tmp_path: Path
+                                                                        ) -> None:
+    from replay.foxglove_layout import SCENE_TOPICS, layout_text
+
+    repo = Path(__file__).resolve().parents[1]
+    text = (repo / "examples" / "foxglove" / "skein.json").read_text()
+    assert text == layout_text(), "regenerate: python -m replay.foxglove_layout"
+    scene = LiveScene(load_scenario(scenario_file(tmp_path)))
+    scene.on_message(state("uav1", (1.0, 2.0)), 0.0)
+    scene.on_message(state("uav1", (1.0, 3.0)), 1.0)
+    scene.on_message(horizon("uav1", (1.0, 3.0)), 1.0)
+    updates = {m.topic for m in scene.frame(1) if m.schema_name == fx.SCENE_UPDATE}
+    assert updates == set(SCENE_TOPICS)
+    doc = json.loads(text)
+    assert f'"topicPath": "{ls.TOPIC_FLEET}.uavs"' in json.dumps(doc)
+    assert all(f'"{t}"' in text for t in SCENE_TOPICS) and '"followTf": "map"' in text
