@@ -24,9 +24,10 @@ shows both.
 
 Without a scenario the scene learns what it can: UAVs from their messages, waypoints
 from the assignments (which carry their positions), obstacles from the reports; no
-LocationFix (no origin). Hostile input: at most `MAX_UAVS` UAVs and `MAX_OBSTACLES`
-discovered obstacles are kept; a message that cannot be drawn (a degenerate obstacle,
-a shape of the wrong dimension) is dropped and counted in `dropped`.
+LocationFix (no origin). Hostile input: at most `MAX_UAVS` UAVs, `MAX_WAYPOINTS`
+learnt waypoints and `MAX_OBSTACLES` discovered obstacles are kept; a message that
+cannot be drawn (a degenerate obstacle, a shape of the wrong dimension) is dropped and
+counted in `dropped`.
 """
 
 from __future__ import annotations
@@ -64,6 +65,7 @@ TOPIC_FLEET = "/skein/fleet"
 FLEET_SCHEMA_NAME = "skein.Fleet"
 
 MAX_UAVS = 256
+MAX_WAYPOINTS = 256
 MAX_OBSTACLES = 1024
 TRAIL_POINTS = 600
 """Most points a trail keeps (the oldest go first)."""
@@ -196,7 +198,7 @@ class LiveScene:
             self.epoch = max(self.epoch, message.mission_epoch)
             if self.scenario is None:
                 for w in message.waypoints:
-                    if w.waypoint_id in self.waypoints or len(self.waypoints) < MAX_OBSTACLES:
+                    if w.waypoint_id in self.waypoints or len(self.waypoints) < MAX_WAYPOINTS:
                         self.waypoints[w.waypoint_id] = tuple(w.position_enu_m)
         elif isinstance(message, ObstacleDiscovered):
             self._on_obstacle(message)
@@ -366,6 +368,7 @@ __all__ = [
     "FLEET_SCHEMA_NAME",
     "MAX_OBSTACLES",
     "MAX_UAVS",
+    "MAX_WAYPOINTS",
     "TOPIC_FIX_PREFIX",
     "TOPIC_FLEET",
     "TOPIC_HORIZON",

@@ -10,6 +10,8 @@ control its certificate (the operator's, or a monitor's) needs only to read.
 
 Messages are taken on the event loop's thread (comms.session hands them over); a
 payload the decoder refuses is counted there (`dropped`) and never reaches the view.
+No message and no sink stops the view: an exception in a handler or a sink is
+counted (`handler_errors`, `sink_errors`, both in `dropped`) and the view goes on.
 """
 
 from __future__ import annotations
@@ -48,11 +50,15 @@ class GroundView:
         self.sinks = list(sinks)
         self._handles: list[Handle] = []
         self._last_full_ns: int | None = None
+        self.handler_errors = 0
+        self.sink_errors = 0
 
     @property
     def dropped(self) -> int:
-        """Messages refused by the decoder, plus those the scene could not draw."""
-        return self.session.decoder.dropped + self.scene.dropped
+        """Messages refused by the decoder, those the scene could not draw, handler and
+        sink errors."""
+        return self.session.decoder.dropped + self.scene.dropped + self.handler_errors + \
+            self.sink_errors
 
     def start(self, loop: asyncio.AbstractEventLoop | None = None) -> None:
         """Subscribe (idempotent)."""
@@ -66,8 +72,11 @@ class GroundView:
 
     def _on_message(self, received: Received) -> None:
         now = time.monotonic()
-        self.monitor.on_message(received.message, now)
-        self.scene.on_message(received.message, now)
+        try:
+            self.monitor.on_message(received.message, now)
+            self.scene.on_message(received.message, now)
+        except Exception:  # a message must never stop the view: counted
+            self.handler_errors += 1
 
     def _on_token(self, event: LivelinessEvent) -> None:
         if event.uav_id is not None:
@@ -86,7 +95,10 @@ class GroundView:
             self._last_full_ns = t_ns
         frame = self.scene.frame(t_ns, full=full)
         for sink in self.sinks:
-            sink.publish(frame, t_ns)
+            try:
+                sink.publish(frame, t_ns)
+            except Exception:  # a failing sink (a full disk, a closed server): counted
+                self.sink_errors += 1
         return len(frame)
 
     async def run(self, display: Display | None, *, refresh_s: float = REFRESH_S,
