@@ -38,6 +38,10 @@ class SceneServerError(RuntimeError):
 class SceneSink(Protocol):
     def publish(self, messages: Iterable[SceneMessage], log_time_ns: int) -> None: ...
 
+    def idle(self) -> bool:
+        """Nobody would see a frame now (a server with no subscriber)."""
+        ...
+
     def close(self) -> None: ...
 
 
@@ -76,6 +80,10 @@ class SceneServer:
             self._channels[topic] = channel
         return channel
 
+    def idle(self) -> bool:
+        """No client subscribes to any channel (channels exist once a frame was sent)."""
+        return bool(self._channels) and not any(c.has_sinks() for c in self._channels.values())
+
     def publish(self, messages: Iterable[SceneMessage], log_time_ns: int) -> None:
         """Send the messages to every client subscribed to their topics."""
         if self._closed:
@@ -107,6 +115,9 @@ class SceneRecording:
     @property
     def path(self) -> Path:
         return self._recorder.path
+
+    def idle(self) -> bool:
+        return False
 
     def publish(self, messages: Iterable[SceneMessage], log_time_ns: int) -> None:
         for m in messages:

@@ -303,3 +303,22 @@ def test_the_layout_file_is_the_generated_one_and_shows_every_scene_topic(tmp_pa
     doc = json.loads(text)
     assert f'"topicPath": "{ls.TOPIC_FLEET}.uavs"' in json.dumps(doc)
     assert all(f'"{t}"' in text for t in SCENE_TOPICS) and '"followTf": "map"' in text
+
+
+@pytest.mark.integration
+def test_with_nobody_watching_only_full_frames_are_built(tmp_path: Path) -> None:
+    session = SwarmSession.open(loopback_config(free_local_port(), hub=True), SWARM)
+    server = SceneServer(port=0)
+    view = GroundView(session, load_scenario(scenario_file(tmp_path)), sinks=[server])
+    try:
+        view.scene.on_message(state("uav1", (1.0, 2.0)), 0.0)
+        assert not server.idle()  # no channel yet: the first frame advertises them
+        assert view.publish_scene(1_000, full=None) > 0  # the first frame is a full one
+        assert server.idle()
+        assert view.publish_scene(2_000) == 0  # fast frame, no subscriber: not built
+        assert view.publish_scene(3_000, full=True) > 0
+        view.sinks.append(SceneRecording(tmp_path / "s.mcap"))
+        assert view.publish_scene(4_000, full=False) > 0  # a recording always takes them
+    finally:
+        view.close()
+        session.close()

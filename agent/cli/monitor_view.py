@@ -5,8 +5,10 @@ liveliness tokens, feeds each decoded message to a `SwarmMonitor` (the table tha
 `skein swarm` prints) and to a `LiveScene` (Foxglove), and `run` redraws the table
 every `refresh_s` and sends the scene to its sinks (foxglove-sdk's WebSocket server,
 an MCAP file) every `scene_period_s`, the slow parts (trails, obstacles, waypoints,
-the fleet table) every `full_period_s`. It publishes nothing: under the swarm's access
-control its certificate (the operator's, or a monitor's) needs only to read.
+the fleet table) every `FULL_PERIOD_S`; while no sink would see them (a server with no
+subscriber) only the full frames are built, which advertise every topic. It publishes
+nothing: under the swarm's access control its certificate (the operator's, or a
+monitor's) needs only to read.
 
 Messages are taken on the event loop's thread (comms.session hands them over); a
 payload the decoder refuses is counted there (`dropped`) and never reaches the view.
@@ -91,6 +93,8 @@ class GroundView:
         if full is None:
             full = self._last_full_ns is None or \
                 t_ns - self._last_full_ns >= FULL_PERIOD_S * 1e9
+        if not full and all(sink.idle() for sink in self.sinks):
+            return 0
         if full:
             self._last_full_ns = t_ns
         frame = self.scene.frame(t_ns, full=full)
