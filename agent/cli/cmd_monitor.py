@@ -101,6 +101,11 @@ def run(args: argparse.Namespace) -> int:
     def say(line: str) -> None:
         print(line, flush=True)
 
+    fleet = (f"{len(scenario.vehicles)} UAVs, {len(scenario.waypoints)} waypoints"
+             if scenario is not None else "fleet and waypoints learnt from the messages")
+    say(f"monitor: swarm {args.swarm}, {fleet}, "
+        + ("INSECURE" if problem is not None else "authenticated") + " (read-only); "
+        "Ctrl-C stops")
     sinks: list[SceneSink] = []
     try:
         if args.foxglove is not None:
@@ -122,11 +127,6 @@ def run(args: argparse.Namespace) -> int:
                             str(exc)) from None
 
     view = GroundView(session, scenario, sinks=sinks)
-    fleet = (f"{len(scenario.vehicles)} UAVs, {len(scenario.waypoints)} waypoints"
-             if scenario is not None else "fleet and waypoints learnt from the messages")
-    say(f"monitor: swarm {args.swarm}, {fleet}, "
-        + ("INSECURE" if problem is not None else "authenticated") + " (read-only); "
-        "Ctrl-C stops")
 
     async def main() -> None:
         task = asyncio.current_task()
