@@ -152,6 +152,7 @@ def test_a_foxglove_client_receives_the_vehicles_over_the_live_server(tmp_path: 
                                            visited=("w1",) if u == "uav1" else ()))
                         uavs.publish(horizon(u, (x, y)))
                     uavs.publish(wall_report())
+                    uavs.put_raw(hub.keys.uav_state("uav1"), b'{"schema": "lies"')  # dropped
                     view.publish_scene()
                     k += 1
                     await asyncio.sleep(0.1)
@@ -167,10 +168,12 @@ def test_a_foxglove_client_receives_the_vehicles_over_the_live_server(tmp_path: 
                         and any(e["id"] == "discovered" for s in scenes for e in s["entities"]))
 
             try:
-                return await foxglove_client(server.url, want, timeout_s=15.0)
+                result = await foxglove_client(server.url, want, timeout_s=15.0)
             finally:
                 flying.cancel()
                 await asyncio.gather(flying, return_exceptions=True)
+            assert view.dropped >= 1 and view.handler_errors == 0 and view.sink_errors == 0
+            return result
         finally:
             view.close()
             uavs.close()
