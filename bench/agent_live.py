@@ -36,7 +36,16 @@ from pathlib import Path
 
 from comms.config import free_local_port, loopback_settings
 from comms.keys import KeyKind
-from comms.messages import AgentStatus, AssignedWaypoint, Assignment, Command, WaypointVisited
+from comms.messages import (
+    AgentMode,
+    AgentStatus,
+    AssignedWaypoint,
+    Assignment,
+    Command,
+    FlightOrder,
+    FlightPhase,
+    WaypointVisited,
+)
 from comms.session import SwarmSession
 from planner.scenario import load_scenario
 from planner.tasking import assign_mission
@@ -93,19 +102,32 @@ async def _fly(args: argparse.Namespace, work: Path) -> dict:
             config.write_text(json.dumps({
                 "uav_id": spec.uav_id, "scenario": str(Path(args.scenario).resolve()),
                 "mavlink_url": spec.mavsdk_url, "zenoh": loopback_settings(hub, hub=False),
-                "swarm": SWARM, "recording": str(work / f"{spec.uav_id}.mcap"),
+                "swarm": SWARM, "leader_id": "bench",
+                "recording": str(work / f"{spec.uav_id}.mcap"),
                 "time_scale": args.time_scale}))
             log = (work / f"{spec.uav_id}.log").open("w")
             procs[spec.uav_id] = subprocess.Popen(
                 [sys.executable, "-m", "agent.cli", "agent", "--config", str(config)],
                 cwd=REPO, stdout=log, stderr=subprocess.STDOUT)
         try:
-            deadline = time.monotonic() + 60
-            while len([s for s in statuses.values() if s.mode.value == "holding"]) < len(specs):
-                if time.monotonic() > deadline or any(p.poll() is not None
-                                                      for p in procs.values()):
-                    raise RuntimeError("agents did not come up; see the logs in " + str(work))
-                await asyncio.sleep(0.1)
+            def go() -> None:  # the operator's go, as a leader relays it (re-sent at 1 Hz)
+                for spec in specs:
+                    leader.publish(FlightOrder(leader_id="bench", uav_id=spec.uav_id,
+                                               order_seq=1, phase=FlightPhase.FLY,
+                                               stamp_ns=time.time_ns()))
+
+            async def all_in(mode: AgentMode, send: bool) -> None:
+                deadline = time.monotonic() + 60
+                while len([s for s in statuses.values() if s.mode is mode]) < len(specs):
+                    if time.monotonic() > deadline or any(p.poll() is not None
+                                                          for p in procs.values()):
+                        raise RuntimeError(f"agents not {mode.value}; see the logs in {work}")
+                    if send:
+                        go()
+                    await asyncio.sleep(1.0 if send else 0.1)
+
+            await all_in(AgentMode.READY, send=False)
+            await all_in(AgentMode.HOLDING, send=True)  # armed, took off, holding
             assignments = [Assignment(
                 mission_epoch=1, leader_id="bench", uav_id=u, command=Command.FLY,
                 waypoints=tuple(AssignedWaypoint(waypoint_id=w, position_enu_m=by_wp[w].position)
@@ -119,6 +141,7 @@ async def _fly(args: argparse.Namespace, work: Path) -> dict:
                 if loop.time() - last_send >= 1.0:  # a leader re-sends at 1 Hz
                     for a in assignments:
                         leader.publish(a)
+                    go()
                     last_send = loop.time()
                 if loop.time() - t0 > args.timeout:
                     raise RuntimeError(f"mission incomplete after {args.timeout:g} s: "
