@@ -49,7 +49,17 @@ from collections import deque
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
+from typing import Any
 
+from agent.leader_orders import (
+    DEFAULT_OPERATOR_IDS,
+    HOME_PHASES,
+    CommandGate,
+    OrderBook,
+    PendingAck,
+    ResumedMission,
+    action_text,
+)
 from agent.trust import (
     DEFAULT_LIMITS,
     ObstacleGate,
@@ -65,19 +75,26 @@ from agent.trust import (
     trail_comes_near,
     visit_radius_m,
 )
+from comms.codec import to_json_obj
 from comms.messages import (
+    AckResult,
     AgentMode,
     AssignedWaypoint,
     Assignment,
     Command,
+    CommandAck,
+    ControlAction,
+    FlightOrder,
+    FlightPhase,
     ObstacleDiscovered,
+    OperatorCommand,
     UavState,
     UavVisits,
     WaypointVisited,
     group_visits,
     visit_pairs,
 )
-from planner.scenario import Scenario
+from planner.scenario import OnAbort, Scenario
 
 DEFAULT_LEADER_ID = "leader"
 TRAIL_STATES = 32
@@ -87,10 +104,15 @@ PENDING_VISIT_S = 2.0
 MAX_PENDING = 16
 """Visit reports waiting per UAV, at most."""
 
-#: Modes in which an agent can be given waypoints.
+#: Modes in which an agent can be given waypoints (IDLE is an agent that refused to fly).
 READY_MODES = frozenset(
-    {AgentMode.IDLE, AgentMode.TAKING_OFF, AgentMode.FLYING, AgentMode.HOLDING}
+    {AgentMode.READY, AgentMode.TAKING_OFF, AgentMode.FLYING, AgentMode.HOLDING,
+     AgentMode.PAUSED}
 )
+#: Modes that take a UAV out of the tasking at once (no grace): the operator took over,
+#: or it is on its way down.
+OUT_MODES = frozenset({AgentMode.OPERATOR, AgentMode.RETURNING, AgentMode.LANDING,
+                       AgentMode.LANDED})
 #: Modes in which an agent is alive but its vehicle holds for a fault (with what each
 #: means): beyond its grace (`LeaderSettings.grace_s`) the UAV is lost for tasking.
 FAULT_DETAIL = {AgentMode.FAILSAFE: "autopilot link lost or out of offboard",
@@ -134,14 +156,29 @@ class LeaderSettings:
     """Longest re-sending of the final command before the leader is done anyway (>= 0)."""
     keep_next_waypoint: bool = True
     """On reassignment each UAV keeps the waypoint it is flying to as its first."""
+    link_grace_s: float = 3.0
+    """A UAV whose liveliness token went away, or whose state went stale, is lost for
+    tasking only once its latest state is older than this (>= 0): a short link drop
+    (a router restart, a Wi-Fi hand-over between hosts) costs it nothing; 0 makes a
+    token loss immediate."""
+    operator_ids: tuple[str, ...] = DEFAULT_OPERATOR_IDS
+    """Ids of the operators whose commands (`skein ctl`) the leader takes (non-empty)."""
+    command_max_age_s: float = 30.0
+    """An operator's command stamped longer ago than this is refused (> 0)."""
+    command_ack_timeout_s: float = 10.0
+    """How long an accepted command waits for every UAV it concerns to report its order
+    before it is acknowledged as timed out (> 0)."""
+    abort_timeout_s: float = 10.0
+    """Longest re-sending of the abort orders before an aborted leader ends anyway (>= 0)."""
     trust: TrustLimits = DEFAULT_LIMITS
     """Bounds of the trust rules for what the UAVs' messages say (agent.trust)."""
 
     def __post_init__(self) -> None:
         positive = ("fleet_timeout_s", "stale_after_s", "republish_period_s",
-                    "obstacle_republish_period_s")
+                    "obstacle_republish_period_s", "command_max_age_s",
+                    "command_ack_timeout_s")
         non_negative = ("failsafe_grace_s", "stall_grace_s", "rebuild_window_s",
-                        "finish_timeout_s")
+                        "finish_timeout_s", "link_grace_s", "abort_timeout_s")
         for name in positive:
             value = getattr(self, name)
             if not (math.isfinite(value) and value > 0):
@@ -152,6 +189,8 @@ class LeaderSettings:
                 raise LeaderSettingsError(f"{name} must be a finite number >= 0, got {value!r}")
         if self.final_command is Command.FLY:
             raise LeaderSettingsError("final_command must be hold or land, not fly")
+        if not self.operator_ids:
+            raise LeaderSettingsError("operator_ids must name at least one operator")
 
     def grace_s(self, mode: AgentMode) -> float:
         """How long a UAV may report the fault ``mode`` before it is lost for tasking."""
@@ -162,6 +201,7 @@ class Phase(StrEnum):
     WAITING = "waiting"  # for the fleet (or, restarted, listening to the mission in progress)
     FLYING = "flying"  # assignments out, watching visits and the fleet
     FINISHING = "finishing"  # every waypoint visited; re-sending the final command
+    ABORTED = "aborted"  # the operator aborted: re-sending the abort orders until applied
     DONE = "done"
 
 
@@ -177,6 +217,10 @@ class AssignRequest:
     reason: str
     number: int
     """Sequence number of the request, to match its result."""
+    budgets: Mapping[str, float] = field(default_factory=dict)
+    """Flight time [s] each UAV may spend on its route, from its battery (its flight-time
+    estimate minus the scenario's reserve); a UAV not listed has no battery limit (the
+    scenario's `endurance` still applies)."""
 
 
 @dataclass(frozen=True)
@@ -197,6 +241,10 @@ class Outbox:
 
     assignments: list[Assignment] = field(default_factory=list)
     obstacles: list[ObstacleDiscovered] = field(default_factory=list)
+    orders: list[FlightOrder] = field(default_factory=list)
+    acks: list[CommandAck] = field(default_factory=list)
+    journal: list[dict[str, Any]] = field(default_factory=list)
+    """Events to append to the journal (agent.leader_journal) before publishing."""
     request: AssignRequest | None = None
     log: list[str] = field(default_factory=list)
     done: bool = False
@@ -280,6 +328,30 @@ class LeaderCore:
         self._strip_needed = False
         self._waiting_logged = False
         self._known_cache: tuple[int, tuple[UavVisits, ...]] = (0, ())
+        # the operator's lifecycle (agent.leader_orders)
+        self.orders = OrderBook(self.views, settings.trust)
+        self.gate = CommandGate(settings.operator_ids, self.views,
+                                max_age_s=settings.command_max_age_s, limits=settings.trust)
+        self.commands: list[tuple[float, str, AckResult, str]] = []
+        """(leader's clock, 'go' / 'pause uav2' ..., result, detail) of every command."""
+        self._pending_acks: list[PendingAck] = []
+        self._acks: list[tuple[OperatorCommand, AckResult, str, tuple[str, ...]]] = []
+        self._events: list[dict[str, Any]] = []
+        self._released: set[str] = set()
+        """UAVs the operator handed back: they rejoin as soon as they are ready."""
+        self.sent_home: dict[str, str] = {}
+        """UAVs ordered to land or return (by an abort, or at their battery's reserve), why."""
+        self.aborted = False
+        self._abort_at: float | None = None
+        self._orders_changed = True
+        self._last_order_publish: float | None = None
+        self.unflyable: frozenset[str] = frozenset()
+        """Waypoints the latest assignment could give no UAV within its battery."""
+        self._short: dict[str, int] = {}
+        """UAV → the epoch in which its battery was found short of its route."""
+        self.resumed = False
+        """Started on a journal of this mission."""
+        self._abort_epoch = False
 
     # --- events ---------------------------------------------------------------------
 
@@ -327,6 +399,7 @@ class LeaderCore:
             view.fault_since = None
         self._seen_epochs[state.uav_id] = max(self._seen_epochs.get(state.uav_id, 0),
                                               state.mission_epoch)
+        self.orders.note_seen(state.uav_id, state.order_seq)
         if state.mission_epoch > 0 and self._in_progress_since is None and self.epoch == 0:
             self._in_progress_since = now
         for waypoint_id in state.visited_waypoint_ids:
@@ -399,6 +472,7 @@ class LeaderCore:
         )
         self.obstacles[report.obstacle_id] = entry
         self._new_obstacles.append(entry)
+        self._events.append({"event": "obstacle", "message": to_json_obj(entry)})
         self._log.append(f"obstacle {report.obstacle_id} reported by {report.reporter_id}: "
                          f"obstacle map version {self.obstacle_map_version}")
 
@@ -412,6 +486,140 @@ class LeaderCore:
         """The solved request (`error` says why a fallback produced `routes`, if one did).
         Applied at the next `tick`."""
         self._result = (request, {u: list(r) for u, r in routes.items()}, error)
+
+    def on_command(self, command: OperatorCommand, now: float,
+                   now_ns: int | None = None) -> None:
+        """An operator's command (`skein ctl`): refused (counted, acked with the reason)
+        or accepted (acked at once; its orders published at the next tick; acked again
+        once applied or timed out)."""
+        text = action_text(command)
+        refusal = self.gate.check(command, now_ns)
+        if refusal is None:
+            refusal = self._not_applicable(command)
+        if refusal is not None:
+            reason, detail = refusal
+            self.rejections.count(reason, f"command {text} from {command.operator_id!r}: "
+                                          f"{detail}")
+            self._acks.append((command, AckResult.REFUSED, f"{reason}: {detail}", ()))
+            if len(self.commands) < 4096:
+                self.commands.append((now, text, AckResult.REFUSED, detail))
+            return
+        self.gate.accept(command)
+        targets = self._command_targets(command)
+        before = {u: self.orders.orders[u].release_seq for u in targets}
+        changes = {u: self._order_after(command.action, u) for u in targets}
+        seq = self.orders.change(changes)
+        self._released.update(u for u in targets if changes[u][1] > before[u])
+        self._log.append(f"operator {command.operator_id}: {text} (command "
+                         f"{command.command_id}) accepted"
+                         + (f": order {seq}" if seq is not None else ": orders unchanged"))
+        self._acks.append((command, AckResult.ACCEPTED, "", ()))
+        self.commands.append((now, text, AckResult.ACCEPTED, ""))
+        self._events.append({"event": "command", "operator_id": command.operator_id,
+                             "command_id": command.command_id,
+                             "action": command.action.value, "uav_id": command.uav_id,
+                             "result": AckResult.ACCEPTED.value})
+        if seq is not None:
+            self._orders_changed = True
+            self._events.append({"event": "order", "seq": seq, "reason": text,
+                                 "orders": self.orders.to_json()})
+        self._pending_acks.append(PendingAck(
+            command, {u: self.orders.orders[u].seq for u in targets},
+            now + self.settings.command_ack_timeout_s))
+        if command.action is ControlAction.ABORT:
+            self._abort(command, targets, now)
+
+    def _not_applicable(self, command: OperatorCommand) -> tuple[Rejection, str] | None:
+        if self.phase is Phase.DONE:
+            return Rejection.COMMAND_NOT_APPLICABLE, "the mission is over"
+        if self.aborted and command.action is not ControlAction.ABORT:
+            return Rejection.COMMAND_NOT_APPLICABLE, "the mission was aborted"
+        u = command.uav_id
+        if u is not None and u in self.sent_home and command.action is not ControlAction.ABORT:
+            return Rejection.COMMAND_NOT_APPLICABLE, f"{u} was sent home ({self.sent_home[u]})"
+        return None
+
+    def _command_targets(self, command: OperatorCommand) -> tuple[str, ...]:
+        if command.uav_id is not None:
+            return (command.uav_id,)
+        if command.action is ControlAction.ABORT:
+            return tuple(self.views)
+        return tuple(u for u in self.views if u not in self.sent_home)
+
+    def _abort_phase(self) -> FlightPhase:
+        return FlightPhase.LAND if self.scenario.on_abort is OnAbort.LAND else FlightPhase.RTL
+
+    def _taken_over(self, uav_id: str) -> bool:
+        state = self.views[uav_id].state
+        return state is not None and state.mode is AgentMode.OPERATOR
+
+    def _order_after(self, action: ControlAction, uav_id: str) -> tuple[FlightPhase, int]:
+        """A UAV's (phase, release_seq) after `action`."""
+        order = self.orders.orders[uav_id]
+        release = order.release_seq
+        if action is ControlAction.GO:
+            return FlightPhase.FLY, release
+        if action is ControlAction.PAUSE:
+            return FlightPhase.PAUSE, release
+        if action is ControlAction.RESUME:
+            return FlightPhase.FLY, release + (1 if self._taken_over(uav_id) else 0)
+        if action is ControlAction.RELEASE:
+            return FlightPhase.FLY, release + 1
+        if order.phase in HOME_PHASES:  # abort of a UAV already on its way down
+            return order.phase, release
+        return self._abort_phase(), release
+
+    def _abort(self, command: OperatorCommand, targets: Sequence[str], now: float) -> None:
+        if command.uav_id is not None:
+            self.sent_home.setdefault(command.uav_id, "aborted by the operator")
+            return
+        for u in targets:
+            self.sent_home.setdefault(u, "aborted by the operator")
+        if self.aborted:
+            return
+        self.aborted = True
+        self._abort_at = now
+        self.phase = Phase.ABORTED
+        self._pending = None
+        self._abort_epoch = True
+
+    def restore(self, journal: ResumedMission, now: float) -> None:
+        """Take up a mission from its journal (agent.leader_journal): epochs and the routes
+        issued, visits, obstacles (re-published at the first tick), standing orders and
+        the operators' last command ids. The leader then listens `rebuild_window_s` to the
+        UAVs (as a restarted leader does) and reassigns what is left."""
+        self.resumed = True
+        for epoch, routes in journal.epochs:
+            self.epoch = max(self.epoch, epoch)
+            self._issued[epoch] = dict(routes)
+            if self._first_epoch is None or epoch < self._first_epoch:
+                self._first_epoch = epoch
+            for u, r in routes.items():
+                if u in self.views:
+                    self._ever_held.setdefault(u, set()).update(r)
+        if journal.epochs:
+            self.routes = {u: r for u, r in journal.epochs[-1][1].items() if u in self.views}
+            self._in_progress_since = now
+        for waypoint_id, uav_id, visit_epoch in journal.visits:
+            if waypoint_id in self._positions and uav_id in self.views and \
+                    waypoint_id not in self.visits:
+                self.visits[waypoint_id] = VisitRecord(waypoint_id, uav_id, visit_epoch, now)
+        for entry in journal.obstacles:
+            if entry.obstacle_id not in self.obstacles:
+                self.obstacles[entry.obstacle_id] = entry
+                self.obstacle_map_version = max(self.obstacle_map_version,
+                                                entry.obstacle_map_version)
+        self._new_obstacles = list(self.obstacles.values())
+        for u, order in journal.orders.items():
+            self.orders.restore(u, order)
+            if order.phase in HOME_PHASES:
+                self.sent_home.setdefault(u, f"ordered to {order.phase.value} before the "
+                                             "restart")
+        self.gate.last_accepted.update(journal.last_commands)
+        self._log.append(
+            f"resumed from the journal: epoch {self.epoch}, {len(self.visits)} waypoints "
+            f"visited, {len(self.obstacles)} obstacles, order {self.orders.seq}; listening "
+            f"{self.settings.rebuild_window_s:g} s to the UAVs")
 
     def _unknown(self, what: str) -> None:
         self.unknown_reports += 1
@@ -428,8 +636,10 @@ class LeaderCore:
 
     @property
     def _rebuilding(self) -> bool:
-        """Restarted, listening to a mission in progress before its first epoch."""
-        return self._in_progress_since is not None and self.epoch == 0
+        """Restarted, listening to a mission in progress before its first epoch (or, resumed
+        from the journal, before its first reassignment)."""
+        return self._in_progress_since is not None and \
+            (self.epoch == 0 or (self.resumed and self.phase is Phase.WAITING))
 
     def _before_this_leader(self, epoch: int) -> bool:
         """An epoch issued before this (restarted) leader started: it cannot say who
@@ -469,13 +679,13 @@ class LeaderCore:
         first = self.visits.get(waypoint_id)
         if first is not None and first.uav_id == uav_id:
             return
-        if waypoint_id in self._ever_held.get(uav_id, ()):
+        if self._rebuilding:  # the UAV's own record is all there is of the time before
+            self._visit(waypoint_id, uav_id, state.mission_epoch, now)
+        elif waypoint_id in self._ever_held.get(uav_id, ()):
             if self._near(self.views[uav_id], waypoint_id):
                 self._visit(waypoint_id, uav_id, state.mission_epoch, now)
             elif not any(v.waypoint_id == waypoint_id for v, _ in self.views[uav_id].pending):
                 self._refuse_visit(Rejection.VISIT_FAR, waypoint_id, uav_id, "own record")
-        elif self._rebuilding:
-            self._visit(waypoint_id, uav_id, state.mission_epoch, now)
         else:
             self._refuse_visit(Rejection.VISIT_NOT_HELD, waypoint_id, uav_id, "own record")
 
@@ -527,6 +737,8 @@ class LeaderCore:
         first = self.visits.get(waypoint_id)
         if first is None:
             self.visits[waypoint_id] = VisitRecord(waypoint_id, uav_id, epoch, now)
+            self._events.append({"event": "visit", "waypoint_id": waypoint_id,
+                                 "uav_id": uav_id, "epoch": epoch})
             self._log.append(f"{waypoint_id} visited by {uav_id} "
                              f"({len(self.visits)}/{len(self._positions)})")
             owner = next((u for u, r in self.routes.items() if waypoint_id in r), None)
@@ -555,26 +767,112 @@ class LeaderCore:
     def present(self, uav_id: str, now: float) -> bool:
         return self.loss_reason(uav_id, now) is None
 
-    def loss_reason(self, uav_id: str, now: float) -> str | None:
-        """Why a UAV does not count as present, or None if it does."""
+    def link_loss(self, uav_id: str, now: float) -> str | None:
+        """Why a UAV is not heard from (its token gone or its state stale, for longer
+        than the link grace), or None."""
         view = self.views[uav_id]
-        if not view.token:
-            return "liveliness token gone" if view.state is not None else "no liveliness token"
         if view.state is None or view.state_at is None:
-            return "no state yet"
+            return "no state yet" if view.token else "no liveliness token"
         age = now - view.state_at
-        if age > self.settings.stale_after_s:
+        grace = self.settings.link_grace_s
+        if not view.token and age > grace:
+            return "liveliness token gone"
+        if age > max(self.settings.stale_after_s, grace):
             return f"state stale for {age:.1f} s"
+        return None
+
+    def loss_reason(self, uav_id: str, now: float) -> str | None:
+        """Why a UAV does not count as present for tasking, or None if it does."""
+        link = self.link_loss(uav_id, now)
+        if link is not None:
+            return link
+        view = self.views[uav_id]
+        assert view.state is not None
+        if uav_id in self.sent_home:
+            return f"sent home: {self.sent_home[uav_id]}"
+        mode = view.state.mode
+        if mode is AgentMode.OPERATOR:
+            return "taken over by the operator"
+        if mode in OUT_MODES:
+            return mode.value
         if view.fault_since is not None and \
-                now - view.fault_since > self.settings.grace_s(view.state.mode):
-            mode = view.state.mode
+                now - view.fault_since > self.settings.grace_s(mode):
             return f"{mode.value} for {now - view.fault_since:.1f} s: {FAULT_DETAIL[mode]}"
         return None
 
     def ready(self, uav_id: str, now: float) -> bool:
         view = self.views[uav_id]
         return self.present(uav_id, now) and view.state is not None \
-            and view.state.mode in READY_MODES
+            and view.state.mode in READY_MODES and not self._at_reserve(view.state)
+
+    # --- battery --------------------------------------------------------------------
+
+    def budget_s(self, uav_id: str) -> float | None:
+        """Flight time [s] a UAV may spend on a route: its estimate minus the reserve
+        (None: unknown, no battery limit)."""
+        state = self.views[uav_id].state
+        if state is None or state.flight_time_left_s is None:
+            return None
+        return state.flight_time_left_s - self.scenario.reserve_s
+
+    def _at_reserve(self, state: UavState) -> bool:
+        return state.flight_time_left_s is not None and \
+            state.flight_time_left_s <= self.scenario.reserve_s
+
+    def route_need_s(self, uav_id: str) -> float:
+        """Flight time [s] the rest of a UAV's route needs (straight lines at v_max from
+        its position through its unvisited waypoints: a lower bound of the assignment's
+        visibility-graph estimate, so that a route the assignment fits in a battery never
+        looks short)."""
+        state = self.views[uav_id].state
+        route = [w for w in self.routes.get(uav_id, ()) if w not in self.visits]
+        if state is None or not route:
+            return 0.0
+        speed = self.scenario.vehicles[self.scenario.vehicle_index(uav_id)].v_max
+        here = tuple(state.position_enu_m)
+        total = 0.0
+        for w in route:
+            there = self._positions[w]
+            total += math.dist(here, there)
+            here = there
+        return total / speed
+
+    def _battery_home(self, now: float) -> None:
+        """A UAV whose estimate is at its reserve is ordered home (RTL) and leaves the
+        fleet (its waypoints go to the others at this tick)."""
+        home = {}
+        for u, view in self.views.items():
+            state = view.state
+            if u in self.sent_home or state is None or not self._at_reserve(state) or \
+                    self.link_loss(u, now) is not None:
+                continue
+            if u not in self.fleet and state.mode not in (AgentMode.FLYING, AgentMode.HOLDING,
+                                                          AgentMode.PAUSED,
+                                                          AgentMode.STALLED):
+                continue  # on the ground, or not ours: it is only never ready
+            home[u] = (FlightPhase.RTL, self.orders.orders[u].release_seq)
+            self.sent_home[u] = (f"battery at its reserve ({state.flight_time_left_s:.0f} s "
+                                 f"left, reserve {self.scenario.reserve_s:g} s)")
+            self._log.append(f"{u}: {self.sent_home[u]}: ordered to return to launch")
+        seq = self.orders.change(home)
+        if seq is not None:
+            self._orders_changed = True
+            self._events.append({"event": "order", "seq": seq, "reason": "battery reserve",
+                                 "orders": self.orders.to_json()})
+
+    def _battery_short(self) -> list[str]:
+        """Fleet members whose battery no longer covers their route (once per epoch)."""
+        parts = []
+        for u in self.fleet:
+            budget = self.budget_s(u)
+            if budget is None or self._short.get(u) == self.epoch:
+                continue
+            need = self.route_need_s(u)
+            if need > 0 and budget < need:
+                self._short[u] = self.epoch
+                parts.append(f"{u} battery short ({budget:.0f} s left above the reserve, "
+                             f"its route needs {need:.0f} s)")
+        return parts
 
     def ready_uavs(self, now: float) -> tuple[str, ...]:
         return tuple(u for u in self.views if self.ready(u, now))
@@ -586,6 +884,8 @@ class LeaderCore:
         out = Outbox()
         if self.phase is not Phase.DONE:
             self._note_faults(now)
+            if self.phase is Phase.FLYING:
+                self._battery_home(now)
             self._apply_result(now, stamp_ns)
             if self.phase is Phase.WAITING:
                 self._tick_waiting(now, stamp_ns, out)
@@ -593,10 +893,94 @@ class LeaderCore:
                 self._tick_flying(now, stamp_ns, out)
             if self.phase is Phase.FINISHING:
                 self._tick_finishing(now)
+            if self.phase is Phase.ABORTED:
+                self._tick_aborted(now, stamp_ns)
             self._republish(now, out)
+            self._publish_orders(now, stamp_ns, out)
+        self._settle_acks(now)
+        out.acks = [self._ack_message(*a, stamp_ns) for a in self._acks]
+        self._acks = []
+        out.journal, self._events = self._events, []
         out.log, self._log = self._log, []
         out.done = self.phase is Phase.DONE
         return out
+
+    def _publish_orders(self, now: float, stamp_ns: int, out: Outbox) -> None:
+        """Every UAV's standing order: at once when one changed, else every
+        `republish_period_s`, to every UAV with a token."""
+        if not (self._orders_changed or self._last_order_publish is None or
+                now - self._last_order_publish >= self.settings.republish_period_s):
+            return
+        self._orders_changed = False
+        self._last_order_publish = now
+        out.orders.extend(self.orders.message(u, self.settings.leader_id, stamp_ns)
+                          for u, v in self.views.items() if v.token)
+
+    def _settle_acks(self, now: float) -> None:
+        """APPLIED once every present UAV a command concerns reports its order (and at
+        least one does), TIMED_OUT at the deadline."""
+        keep: list[PendingAck] = []
+        for p in self._pending_acks:
+            present = [u for u in p.targets if self.link_loss(u, now) is None]
+            applied = tuple(u for u, seq in p.targets.items()
+                            if (s := self.views[u].state) is not None and s.order_seq >= seq)
+            if present and all(u in applied for u in present):
+                result, detail = AckResult.APPLIED, ""
+            elif now >= p.deadline:
+                missing = [u for u in p.targets if u not in applied]
+                result = AckResult.TIMED_OUT
+                detail = (f"not reported within {self.settings.command_ack_timeout_s:g} s "
+                          f"by {', '.join(missing)}")
+            else:
+                keep.append(p)
+                continue
+            text = action_text(p.command)
+            self._acks.append((p.command, result, detail, applied))
+            self._log.append(f"operator {p.command.operator_id}: {text} (command "
+                             f"{p.command.command_id}) {result.value}"
+                             + (f": {detail}" if detail else ""))
+            if len(self.commands) < 4096:
+                self.commands.append((now, text, result, detail))
+            self._events.append({"event": "command", "operator_id": p.command.operator_id,
+                                 "command_id": p.command.command_id,
+                                 "action": p.command.action.value,
+                                 "uav_id": p.command.uav_id, "result": result.value,
+                                 "applied_uav_ids": list(applied)})
+        self._pending_acks = keep
+
+    def _ack_message(self, command: OperatorCommand, result: AckResult, detail: str,
+                     applied: tuple[str, ...], stamp_ns: int) -> CommandAck:
+        return CommandAck(leader_id=self.settings.leader_id, operator_id=command.operator_id,
+                          command_id=command.command_id, action=command.action,
+                          uav_id=command.uav_id, result=result, detail=detail[:256],
+                          applied_uav_ids=applied, stamp_ns=stamp_ns)
+
+    def _tick_aborted(self, now: float, stamp_ns: int) -> None:
+        """Re-send the abort orders until every UAV heard from reports them, or
+        `abort_timeout_s`; agents that predate orders get a hold (or land) assignment."""
+        if self._abort_epoch:
+            self._abort_epoch = False
+            command = Command.LAND if self.scenario.on_abort is OnAbort.LAND else Command.HOLD
+            targets = tuple(u for u, v in self.views.items() if v.token)
+            self._new_epoch({}, "aborted by the operator", command)
+            self.fleet = ()
+            self.routes = {}
+            self.current = {u: self._assignment(u, command, (), stamp_ns) for u in targets}
+            self.history.append(Reassignment(self.epoch, now, "aborted by the operator", {},
+                                             command))
+            self._log.append(f"epoch {self.epoch}: mission aborted by the operator, "
+                             f"{len(self.visits)}/{len(self._positions)} waypoints visited; "
+                             f"ordering {self._abort_phase().value} to "
+                             f"{', '.join(targets) or 'nobody'}")
+            self._last_publish = None
+        acked = all(self.link_loss(u, now) is not None or
+                    (s := self.views[u].state) is None or
+                    s.order_seq >= self.orders.orders[u].seq for u in self.views)
+        assert self._abort_at is not None
+        if acked or now - self._abort_at >= self.settings.abort_timeout_s:
+            if not acked:
+                self._log.append("abort orders not reported by every UAV in time")
+            self.phase = Phase.DONE
 
     def take_log(self) -> list[str]:
         """The lines logged since the last tick (for a runtime whose tick failed)."""
@@ -623,7 +1007,9 @@ class LeaderCore:
                 self._finish(now, stamp_ns)
                 return
             self.joined_in_progress = True
-            reason = (f"joined a mission in progress (epochs up to {self.max_seen_epoch}, "
+            what = "resumed from the journal" if self.resumed else \
+                "joined a mission in progress"
+            reason = (f"{what} (epochs up to {max(self.epoch, self.max_seen_epoch)}, "
                       f"{len(self.visits)} waypoints visited)")
         elif len(ready) == len(self.views):
             reason = "fleet ready"
@@ -650,14 +1036,17 @@ class LeaderCore:
             return
         lost = {u: r for u in self.fleet if (r := self.loss_reason(u, now)) is not None}
         outside = [u for u in self.ready_uavs(now) if u not in self.fleet]
-        joined = [u for u in outside if u not in self.dropped]
-        standby = [u for u in outside if u in self.dropped]
+        joined = [u for u in outside if u not in self.dropped or u in self._released]
+        standby = [u for u in outside if u not in joined]
         left = [u for u in self.fleet if u not in lost]
-        if lost or joined or (standby and not left):
+        short = self._battery_short()
+        if lost or joined or short or (standby and not left):
             staying = [u for u in self.views if u in left or u in outside]
             parts = [f"{u} lost ({r})" for u, r in lost.items()]
-            parts += [f"{u} joined" for u in joined]
+            parts += [f"{u} released by the operator" if u in self._released else
+                      f"{u} joined" for u in joined]
             parts += [f"{u} back from standby" for u in standby]
+            parts += short
             reason = "; ".join(parts)
             if not staying:
                 self._drop_all(now, stamp_ns, reason)
@@ -671,6 +1060,9 @@ class LeaderCore:
             if routes != self.routes:
                 self._publish_epoch(routes, now, stamp_ns,
                                     "a waypoint was visited by another UAV than its assignee")
+        elif self.unflyable and set(self.unvisited) <= self.unflyable and \
+                all(w in self.visits for r in self.routes.values() for w in r):
+            self._finish(now, stamp_ns, complete=False)
 
     def _drop_all(self, now: float, stamp_ns: int, reason: str) -> None:
         """Every fleet member is gone: tell them to hold and wait for any to come back."""
@@ -690,20 +1082,25 @@ class LeaderCore:
                 self._log.append("final command not acknowledged by every UAV in time")
             self.phase = Phase.DONE
 
-    def _finish(self, now: float, stamp_ns: int) -> None:
-        self.completed_at = now
+    def _finish(self, now: float, stamp_ns: int, complete: bool = True) -> None:
+        """Every waypoint visited (or, `complete` False, every one left is beyond every
+        battery): command the final hold (or land) to every UAV with a token."""
+        if complete:
+            self.completed_at = now
         self._finish_at = now
         self.phase = Phase.FINISHING
         command = self.settings.final_command
         targets = tuple(u for u, v in self.views.items() if v.token)
-        self._new_epoch({})
+        reason = "mission complete" if complete else \
+            f"mission incomplete: {', '.join(self.unvisited)} beyond every UAV's battery"
+        self._new_epoch({}, reason, command)
         self.fleet = ()
         self.routes = {}
         self.current = {u: self._assignment(u, command, (), stamp_ns) for u in targets}
-        self.history.append(Reassignment(self.epoch, now, "mission complete", {}, command))
+        self.history.append(Reassignment(self.epoch, now, reason, {}, command))
         elapsed = "" if self.first_assigned_at is None or self.joined_in_progress else \
             f" {now - self.first_assigned_at:.1f} s after the first assignment"
-        self._log.append(f"epoch {self.epoch}: mission complete, {len(self.visits)} waypoints "
+        self._log.append(f"epoch {self.epoch}: {reason}, {len(self.visits)} waypoints "
                          f"visited{elapsed}; commanding {command.value} to "
                          f"{', '.join(targets) or 'nobody'}")
         self._last_publish = None  # publish at once
@@ -721,8 +1118,19 @@ class LeaderCore:
                 pinned[u] = keep
                 starts[u] = self._positions[keep]
         waypoints = tuple(w for w in self.unvisited if w not in pinned.values())
+        budgets: dict[str, float] = {}
+        for u in starts:
+            budget = self.budget_s(u)
+            if budget is None:
+                continue
+            state = self.views[u].state
+            if u in pinned and state is not None:  # the leg to the kept waypoint comes first
+                speed = self.scenario.vehicles[self.scenario.vehicle_index(u)].v_max
+                budget -= math.dist(tuple(state.position_enu_m), starts[u]) / speed
+            budgets[u] = budget
         self._requests += 1
-        request = AssignRequest(tuple(starts), starts, waypoints, pinned, reason, self._requests)
+        request = AssignRequest(tuple(starts), starts, waypoints, pinned, reason, self._requests,
+                                budgets)
         self._pending = request
         out.request = request
 
@@ -744,10 +1152,16 @@ class LeaderCore:
         if self._pending is None or request.number != self._pending.number:
             return
         self._pending = None
-        if self.complete:
-            return  # every waypoint was visited meanwhile: the next tick finishes
+        if self.complete or self.phase is not Phase.FLYING:
+            return  # every waypoint was visited meanwhile (the next tick finishes), or aborted
         if error is not None:
             self._log.append(f"task assignment failed ({error}): fell back to nearest-first")
+        assigned = {w for r in routes.values() for w in r}
+        missing = [w for w in request.waypoint_ids if w not in assigned]
+        self.unflyable = frozenset(missing)
+        if missing:
+            self._log.append(f"waypoints {', '.join(missing)} are beyond every UAV's battery "
+                             "(flight time left minus the reserve): left unassigned")
         gone = [u for u in request.uav_ids if not self.present(u, now)]
         if gone:
             self._log.append(f"discarding the assignment for {', '.join(request.uav_ids)}: "
@@ -762,8 +1176,9 @@ class LeaderCore:
     ) -> None:
         """Make `routes` the current assignment under a new epoch; UAVs that are not in it
         but have a token are told to hold."""
-        self._new_epoch(routes)
+        self._new_epoch(routes, reason, Command.FLY)
         self.dropped = (self.dropped | {u for u in self.fleet if u not in routes}) - set(routes)
+        self._released -= set(routes)
         self.fleet = tuple(routes)
         self.routes = dict(routes)
         current = {u: self._assignment(u, Command.FLY, r, stamp_ns) for u, r in routes.items()}
@@ -779,10 +1194,14 @@ class LeaderCore:
                          + (f"; hold: {', '.join(held)}" if held else ""))
         self._last_publish = None  # publish at once
 
-    def _new_epoch(self, routes: Mapping[str, tuple[str, ...]]) -> None:
+    def _new_epoch(self, routes: Mapping[str, tuple[str, ...]], reason: str,
+                   command: Command) -> None:
         """The next epoch (checked arithmetic: agent.trust.next_epoch), and who holds what
-        in it."""
+        in it (journaled)."""
         self.epoch = next_epoch(self.epoch, self.max_seen_epoch)
+        self._events.append({"event": "epoch", "epoch": self.epoch, "reason": reason,
+                             "command": command.value,
+                             "routes": {u: list(r) for u, r in routes.items()}})
         if self._first_epoch is None:
             self._first_epoch = self.epoch
         if len(self._issued) >= 4096:
@@ -853,6 +1272,12 @@ class LeaderCore:
             unknown_reports=self.unknown_reports,
             started_at=self.started_at,
             rejected=self.rejections.by_reason(),
+            aborted=self.aborted,
+            commands=tuple((round(t - self.started_at, 3), text, result.value, detail)
+                           for t, text, result, detail in self.commands),
+            order_seq=self.orders.seq,
+            sent_home=dict(self.sent_home),
+            unflyable=tuple(sorted(self.unflyable - set(self.visits))),
         )
 
 
@@ -874,6 +1299,16 @@ class LeaderSummary:
     started_at: float
     rejected: Mapping[str, int] = field(default_factory=dict)
     """Messages refused by the trust rules (and handler errors), by reason."""
+    aborted: bool = False
+    """The operator aborted the mission."""
+    commands: tuple[tuple[float, str, str, str], ...] = ()
+    """(seconds after the start, action, result, detail) of every operator command and
+    of its outcome."""
+    order_seq: int = 0
+    sent_home: Mapping[str, str] = field(default_factory=dict)
+    """UAVs ordered to land or return, and why."""
+    unflyable: tuple[str, ...] = ()
+    """Unvisited waypoints beyond every UAV's battery at the latest assignment."""
 
     def to_json(self) -> dict[str, object]:
         return {
@@ -890,12 +1325,19 @@ class LeaderSummary:
             "obstacle_map_version": self.obstacle_map_version,
             "unknown_reports": self.unknown_reports,
             "rejected": dict(self.rejected),
+            "aborted": self.aborted,
+            "commands": [{"t_s": t, "action": a, "result": r, "detail": d}
+                         for t, a, r, d in self.commands],
+            "order_seq": self.order_seq,
+            "sent_home": dict(self.sent_home),
+            "unflyable": list(self.unflyable),
         }
 
 
 __all__ = [
     "DEFAULT_LEADER_ID",
     "FAULT_MODES",
+    "OUT_MODES",
     "READY_MODES",
     "AssignRequest",
     "LeaderCore",

@@ -64,6 +64,11 @@ class Rejection(StrEnum):
     OBSTACLE_TOO_LARGE = "obstacle_too_large"  # wider than `obstacle_max_extent_m`
     OBSTACLE_OUT_OF_RANGE = "obstacle_out_of_range"  # beyond the reporter's sensor range
     OBSTACLE_BAD_SHAPE = "obstacle_bad_shape"  # wrong dimension, empty or unbounded
+    UNKNOWN_OPERATOR = "unknown_operator"  # an operator's command from an id not configured
+    COMMAND_REPLAY = "command_replay"  # a command_id not above the last one accepted
+    STALE_STAMP = "stale_stamp"  # an operator's command stamped too long ago
+    UNKNOWN_UAV = "unknown_uav"  # an operator's command for a UAV not in the scenario
+    COMMAND_NOT_APPLICABLE = "command_not_applicable"  # e.g. anything but abort after one
     HANDLER_ERROR = "handler_error"  # handling the message raised: counted, loop goes on
 
 

@@ -65,7 +65,7 @@ POS = {w.id: w.position for w in SCENARIO.waypoints}
 START = {v.id: v.start for v in SCENARIO.vehicles}
 
 
-def state(uav: str, *, epoch: int = 0, mode: AgentMode = AgentMode.IDLE,
+def state(uav: str, *, epoch: int = 0, mode: AgentMode = AgentMode.READY,
           position: Sequence[float] | None = None, next_wp: str | None = None,
           visited: Sequence[str] = (), known: Mapping[str, Sequence[str]] | None = None
           ) -> UavState:
@@ -97,12 +97,16 @@ def fly_route(d: Driver, uav: str, route: Sequence[str], epoch: int) -> None:
                               visited=route[: i + 1]), d.now)
 
 
+NO_LINK_GRACE = LeaderSettings(link_grace_s=0.0)
+"""A token loss is a loss at once (the link grace has tests of its own)."""
+
+
 class Driver:
     """Runs a core: solves its requests synchronously, keeps what it published."""
 
     def __init__(self, settings: LeaderSettings | None = None, now: float = 0.0) -> None:
         self.now = now
-        self.core = LeaderCore(SCENARIO, settings or LeaderSettings(), now)
+        self.core = LeaderCore(SCENARIO, settings or NO_LINK_GRACE, now)
         self.published: list[Assignment] = []
         self.obstacles: list[ObstacleDiscovered] = []
         self.requests: list[AssignRequest] = []
@@ -356,7 +360,7 @@ def test_token_loss_reassigns_the_unvisited_waypoints_among_the_rest() -> None:
 
 
 def test_stale_state_loses_the_uav_and_tells_it_to_hold() -> None:
-    d, _ = started(LeaderSettings(stale_after_s=1.0))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, stale_after_s=1.0))
     quiet = "u2"
     for _ in range(12):
         d.refresh([u for u in UAVS if u != quiet])
@@ -369,7 +373,7 @@ def test_stale_state_loses_the_uav_and_tells_it_to_hold() -> None:
 
 
 def test_failsafe_beyond_the_grace_is_a_loss() -> None:
-    d, _ = started(LeaderSettings(failsafe_grace_s=0.5))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, failsafe_grace_s=0.5))
     d.core.on_state(state("u1", epoch=1, mode=AgentMode.FAILSAFE), d.now)
     d.refresh(["u2", "u3"])
     assert d.tick(0.3).request is None
@@ -387,7 +391,7 @@ def fly_state(d: Driver, uav: str, mode: AgentMode = AgentMode.FLYING) -> UavSta
 @pytest.mark.parametrize("fault", [AgentMode.FAILSAFE, AgentMode.STALLED])
 def test_a_uav_holding_for_a_fault_beyond_the_grace_is_lost_for_tasking(
         fault: AgentMode) -> None:
-    d, out = started(LeaderSettings(failsafe_grace_s=2.0, stall_grace_s=2.0))
+    d, out = started(LeaderSettings(link_grace_s=0.0, failsafe_grace_s=2.0, stall_grace_s=2.0))
     routes = routes_of(out.assignments)
     victim = max(routes, key=lambda u: len(routes[u]))
     done_wp = routes[victim][0]
@@ -414,7 +418,7 @@ def test_a_uav_holding_for_a_fault_beyond_the_grace_is_lost_for_tasking(
 
 
 def test_a_fault_shorter_than_the_grace_changes_nothing() -> None:
-    d, _ = started(LeaderSettings(failsafe_grace_s=1.0))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, failsafe_grace_s=1.0))
     for _ in range(3):
         for _ in range(8):  # 0.8 s in failsafe, then flying again
             d.core.on_state(fly_state(d, "u1", AgentMode.FAILSAFE), d.now)
@@ -456,7 +460,7 @@ def lose_to_failsafe(d: Driver, victim: str, grace_s: float) -> None:
 
 
 def test_a_recovered_uav_stands_by_until_the_next_reassignment() -> None:
-    d, _ = started(LeaderSettings(failsafe_grace_s=0.5, stale_after_s=1.0))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, failsafe_grace_s=0.5, stale_after_s=1.0))
     lose_to_failsafe(d, "u1", 0.5)
     epoch = d.core.epoch
     routes = dict(d.core.routes)
@@ -483,7 +487,7 @@ def test_a_recovered_uav_stands_by_until_the_next_reassignment() -> None:
 
 
 def test_a_recovered_uav_joins_at_once_when_nobody_else_is_left() -> None:
-    d, _ = started(LeaderSettings(failsafe_grace_s=0.5))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, failsafe_grace_s=0.5))
     d.core.on_token("u2", False, d.now)
     d.core.on_token("u3", False, d.now)
     lose_to_failsafe(d, "u1", 0.5)
@@ -531,7 +535,7 @@ def test_keeps_the_waypoint_each_uav_flies_to() -> None:
 
 
 def test_everyone_lost_then_one_comes_back() -> None:
-    d, _ = started(LeaderSettings(stale_after_s=1.0))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, stale_after_s=1.0))
     for u in UAVS:
         d.core.on_token(u, False, d.now)
     out = d.tick()
@@ -667,7 +671,7 @@ def test_a_visit_known_second_hand_then_first_hand_is_one_visit() -> None:
 
 
 def test_restarted_leader_puts_a_uav_in_failsafe_on_standby() -> None:
-    d = Driver(LeaderSettings(rebuild_window_s=1.0, failsafe_grace_s=0.5))
+    d = Driver(LeaderSettings(link_grace_s=0.0, rebuild_window_s=1.0, failsafe_grace_s=0.5))
     for u in UAVS:
         d.core.on_token(u, True, d.now)
     for _ in range(12):
@@ -699,7 +703,7 @@ def test_restarted_leader_with_everything_visited_just_finishes() -> None:
 
 
 def test_discovered_obstacles_are_republished_and_versioned() -> None:
-    d, _ = started(LeaderSettings(obstacle_republish_period_s=1.0))
+    d, _ = started(LeaderSettings(link_grace_s=0.0, obstacle_republish_period_s=1.0))
     report = ObstacleDiscovered(
         reporter_id="u1", obstacle_id="new1", obstacle_map_version=0, stamp_ns=5,
         geometry=BoxGeometry(min_enu_m=(20.0, 40.0), max_enu_m=(25.0, 50.0)))
