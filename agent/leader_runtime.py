@@ -1,8 +1,10 @@
 """The leader's asyncio runtime: zenoh in, `LeaderCore` decisions, zenoh out.
 
-Subscriptions (states, visits, obstacle reports) and the liveliness watch feed the core
-on the event loop's thread; `tick` runs every `tick_s` and right after every event that
-may need an answer; task assignments are solved in a worker thread.
+Subscriptions (states, visits, obstacle reports, the operator's commands) and the
+liveliness watch feed the core on the event loop's thread; `tick` runs every `tick_s`
+and right after every event that may need an answer; task assignments are solved in a
+worker thread. Each tick's journal events (agent.leader_journal) are written and synced
+before its messages (assignments, orders, acks, obstacles) are published.
 
 No message can end the leader: every handler is wrapped (agent.trust.guarded), a tick
 or a publication that raises is counted as `handler_error` and logged once per reason,
@@ -22,11 +24,19 @@ from agent.leader import AssignRequest, LeaderCore, LeaderSettings, LeaderSummar
 from agent.leader_routes import solve_request
 from agent.trust import Rejection, guarded, make_prescreen
 from comms.keys import KeyKind
-from comms.messages import Message, ObstacleDiscovered, UavState, WaypointVisited
+from comms.messages import (
+    Message,
+    ObstacleDiscovered,
+    OperatorCommand,
+    UavState,
+    WaypointVisited,
+)
 from comms.session import CommsError
 from planner.scenario import Scenario
 
 if TYPE_CHECKING:
+    from agent.leader_journal import LeaderJournal
+    from agent.leader_orders import ResumedMission
     from comms.liveliness import LivelinessEvent
     from comms.session import Received, SwarmSession
 
@@ -38,6 +48,7 @@ class LeaderResult:
     summary: LeaderSummary
     dropped_messages: int
     completed: bool
+    aborted: bool = False
 
 
 async def run_leader(
@@ -49,15 +60,20 @@ async def run_leader(
     tick_s: float = 0.1,
     clock: Callable[[], float] = time.monotonic,
     alone_warning_s: float = 10.0,
+    journal: LeaderJournal | None = None,
+    resume: ResumedMission | None = None,
 ) -> LeaderResult:
     """Lead the mission over `session` until it is complete (then return) or cancelled.
 
     Subscriptions and the liveliness watch feed the core; `tick` runs every `tick_s`
     and right after every solve; solves run in a worker thread. With no zenoh peer or
     router after `alone_warning_s` (zenoh opens a session whose authentication fails
-    without an error) it says so, once.
+    without an error) it says so, once. `journal`: where events are appended; `resume`:
+    what a journal held (the core takes it up before the first tick).
     """
     core = LeaderCore(scenario, settings, clock())
+    if resume is not None:
+        core.restore(resume, clock())
     keys = session.keys
     wake = asyncio.Event()
     last_dropped = 0
@@ -79,6 +95,26 @@ async def run_leader(
     def on_obstacle(received: Received) -> None:
         if isinstance(received.message, ObstacleDiscovered):
             core.on_obstacle(received.message, clock(), time.time_ns())
+
+    def on_command(received: Received) -> None:
+        if isinstance(received.message, OperatorCommand):
+            core.on_command(received.message, clock(), time.time_ns())
+            wake.set()
+
+    journal_failed = False
+
+    def write_journal(events: list[dict[str, object]]) -> None:
+        nonlocal journal_failed
+        if journal is None or not events:
+            return
+        try:
+            journal.append(events)
+        except (OSError, ValueError) as exc:
+            rejections.count(Rejection.HANDLER_ERROR, f"journal: {exc}"[:200])
+            if not journal_failed:
+                journal_failed = True
+                log(f"warning: the journal {journal.path} refuses writes ({exc}): a restart "
+                    "would not resume what follows")
 
     def on_token(event: LivelinessEvent) -> None:
         if event.uav_id is not None:
@@ -107,6 +143,7 @@ async def run_leader(
         session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), guarded(on_visit, rejections)),
         session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE),
                           guarded(on_obstacle, rejections)),
+        session.subscribe(keys.operator_command(), guarded(on_command, rejections)),
         session.watch_liveliness(guarded(on_token, rejections), pattern=keys.alive_uavs()),
     ]
     log(f"swarm {session.swarm}, scenario {scenario.name}: {len(scenario.vehicles)} UAVs, "
@@ -130,8 +167,13 @@ async def run_leader(
                     out = Outbox(log=core.take_log())
                 for line in out.log:
                     log(line)
+                write_journal(out.journal)  # before anything of this tick is published
                 for assignment in out.assignments:
                     publish(assignment)
+                for order in out.orders:
+                    publish(order)
+                for ack in out.acks:
+                    publish(ack)
                 for obstacle in out.obstacles:
                     publish(obstacle, keys.obstacle_map())
                 if out.request is not None:
@@ -150,7 +192,7 @@ async def run_leader(
         for handle in handles:
             handle.close()
         token.close()
-    return LeaderResult(core.summary(), session.decoder.dropped, core.complete)
+    return LeaderResult(core.summary(), session.decoder.dropped, core.complete, core.aborted)
 
 
 __all__ = ["LeaderResult", "run_leader"]

@@ -11,11 +11,15 @@ from typing import TYPE_CHECKING, Any
 if TYPE_CHECKING:
     from agent.leader import LeaderSettings
 
-HELP = ("run the leader: wait for the fleet, assign the waypoints, reassign when a UAV is lost, "
-        "command hold (or land) when every waypoint is visited")
+HELP = ("run the leader: wait for the fleet, assign the waypoints, relay the operator's "
+        "commands (skein ctl) as flight orders, reassign when a UAV is lost, command hold "
+        "(or land) when every waypoint is visited")
 
 DEFAULT_SWARM = "skein"
 EXIT_INCOMPLETE = 1
+"""The mission ended without every waypoint visited (or the leader could not start)."""
+EXIT_ABORTED = 3
+"""The operator aborted the mission (`skein ctl abort`)."""
 EXIT_TERMINATED = 143
 
 
@@ -49,12 +53,24 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--rebuild-window", type=float, default=2.0, metavar="S",
                    help="joining a mission in progress, listen S seconds before reassigning "
                         "(default 2)")
+    p.add_argument("--link-grace", type=float, default=3.0, metavar="S",
+                   help="a UAV whose liveliness token went or whose state went stale is lost "
+                        "only once its latest state is S seconds old (default 3; 0: a token "
+                        "loss is immediate)")
+    p.add_argument("--operator-id", action="append", default=None, metavar="ID",
+                   help="take the operator's commands (skein ctl) from this operator id "
+                        "(repeatable; default operator)")
+    p.add_argument("--journal", type=Path, metavar="FILE",
+                   help="append every epoch, visit, obstacle, order and operator command to "
+                        "FILE (JSON lines, synced); started on an existing journal of the "
+                        "same scenario, the leader resumes the mission from it")
     p.add_argument("--summary", type=Path, metavar="FILE.json",
                    help="write the leader's summary (visits, epochs, mission time) here")
 
 
 def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
     from agent.leader import LeaderSettings, LeaderSettingsError
+    from agent.leader_orders import DEFAULT_OPERATOR_IDS
     from comms.messages import Command
     from planner.fields import ScenarioError
 
@@ -67,6 +83,8 @@ def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
             stall_grace_s=args.stall_grace,
             rebuild_window_s=args.rebuild_window,
             final_command=Command.LAND if args.land else Command.HOLD,
+            link_grace_s=args.link_grace,
+            operator_ids=tuple(args.operator_id) if args.operator_id else DEFAULT_OPERATOR_IDS,
         )
     except LeaderSettingsError as exc:
         raise ScenarioError("leader settings", str(exc)) from None
@@ -76,6 +94,7 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from agent.leader_journal import JournalError, LeaderJournal, read_journal, start_event
     from agent.leader_runtime import LeaderResult, run_leader
     from comms.config import CommsConfigError, as_config
     from comms.keys import KeyExprError, validate_id
@@ -86,7 +105,24 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     settings = settings_from_args(args)
+    journal: LeaderJournal | None = None
+    resume = None
+    if args.journal is not None:
+        try:
+            found = read_journal(args.journal, scenario)
+            journal = LeaderJournal(args.journal)
+            if found.events == 0:
+                journal.append([start_event(scenario)])
+        except (JournalError, OSError) as exc:
+            raise ScenarioError("--journal", str(exc)) from None
+        if found.dropped or found.torn:
+            print(f"journal {args.journal}: dropped {found.dropped} unreadable line(s)"
+                  + (", and a torn last line" if found.torn else ""), flush=True)
+        if found.resumable:
+            resume = found.mission
     try:
+        for operator_id in settings.operator_ids:
+            validate_id(operator_id, "--operator-id")
         validate_id(args.swarm, "--swarm")
         validate_id(args.leader_id, "--leader-id")
         config: Any = as_config(args.zenoh if args.zenoh is not None else {})
@@ -112,7 +148,8 @@ def run(args: argparse.Namespace) -> int:
         if task is not None:
             loop.add_signal_handler(signal.SIGTERM, task.cancel)
         try:
-            return await run_leader(scenario, session, settings, log=log)
+            return await run_leader(scenario, session, settings, log=log, journal=journal,
+                                    resume=resume)
         except asyncio.CancelledError:
             return None
 
@@ -120,6 +157,8 @@ def run(args: argparse.Namespace) -> int:
         result = asyncio.run(main())
     finally:
         session.close()
+        if journal is not None:
+            journal.close()
     if result is None:
         log("leader terminated")
         return EXIT_TERMINATED
@@ -135,5 +174,8 @@ def run(args: argparse.Namespace) -> int:
         f"{sum(summary.rejected.values())} refused by the trust rules"
         + (f" ({', '.join(f'{k} {v}' for k, v in summary.rejected.items())})"
            if summary.rejected else "")
-        + f", {len(summary.duplicate_visits)} duplicate visits")
+        + f", {len(summary.duplicate_visits)} duplicate visits"
+        + (", ABORTED by the operator" if summary.aborted else ""))
+    if result.aborted:
+        return EXIT_ABORTED
     return 0 if result.completed else EXIT_INCOMPLETE
