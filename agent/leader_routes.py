@@ -38,7 +38,13 @@ def solve_request(
     discovered: Mapping[str, ObstacleDiscovered] | None = None,
 ) -> tuple[dict[str, list[str]], str | None]:
     """Routes for a request (each pinned waypoint first) and, if the task assignment
-    failed and the nearest-first fallback was used, why. Pure; may take seconds."""
+    failed and the nearest-first fallback was used, why. Pure; may take seconds.
+
+    Each route stays within its UAV's battery budget (`AssignRequest.budgets`, as the
+    assignment's per-UAV endurance). When some waypoint fits no battery the assignment
+    is infeasible and the nearest-first fallback, within the budgets too, leaves out what
+    fits nobody: the leader reports those waypoints and keeps them for a later
+    reassignment (agent.leader: `unflyable`)."""
     from planner.tasking import assign_mission
 
     obstacles = assignment_obstacles(scenario, discovered or {})
@@ -50,7 +56,8 @@ def solve_request(
     else:
         try:
             ma = assign_mission(scenario, starts=starts, uav_ids=request.uav_ids,
-                                waypoint_ids=request.waypoint_ids, obstacles=obstacles)
+                                waypoint_ids=request.waypoint_ids, obstacles=obstacles,
+                                endurance=request.budgets)
             routes = {u: list(r) for u, r in ma.routes().items()}
             missing = set(request.waypoint_ids) - {w for r in routes.values() for w in r}
             if missing:
@@ -60,7 +67,7 @@ def solve_request(
             positions = {w.id: w.position for w in scenario.waypoints}
             speeds = {v.id: v.v_max for v in scenario.vehicles}
             routes = greedy_routes(starts, {w: positions[w] for w in request.waypoint_ids},
-                                   speeds)
+                                   speeds, request.budgets)
     for u, w in request.pinned.items():
         routes.setdefault(u, []).insert(0, w)
     return routes, error

@@ -69,6 +69,7 @@ def assign_mission(
     steiner_per_edge: int = 0,
     method: AssignmentMethod | str | None = None,
     seed: int = 0,
+    endurance: Mapping[str, float] | None = None,
 ) -> MissionAssignment:
     """Split ``scenario``'s waypoints between its UAVs, minimising the longest route (eq. 6-8).
 
@@ -76,6 +77,9 @@ def assign_mission(
     reassigning); ``uav_ids`` and ``waypoint_ids`` restrict the fleet and the
     waypoints (in scenario order when omitted); ``obstacles`` replaces the
     scenario's known obstacles (for instance once more of them are known).
+    ``endurance`` lowers UAVs' flight-time limits [s] by id (e.g. what a battery has left
+    above its reserve): each UAV's limit is the lower of it and the scenario's
+    ``endurance`` (eqs. 6-7); a limit <= 0 leaves the UAV nothing to fly.
     """
     fleet = [scenario.vehicles[scenario.vehicle_index(u)] for u in uav_ids] \
         if uav_ids is not None else list(scenario.vehicles)
@@ -101,7 +105,7 @@ def assign_mission(
         speeds=np.array([v.v_max for v in fleet]),
         alpha=scenario.weights.assignment,
         return_to_start=scenario.assignment.return_to_start,
-        endurance=np.array([v.endurance for v in fleet]),
+        endurance=np.array([_endurance(v.endurance, endurance, v.id) for v in fleet]),
         uav_ids=tuple(v.id for v in fleet),
         waypoint_ids=tuple(w.id for w in wps),
     )
@@ -111,6 +115,16 @@ def assign_mission(
     )
     return MissionAssignment(result, tables, problem.uav_ids, problem.waypoint_ids,
                              start_points, scenario.assignment.return_to_start)
+
+
+_NO_FLIGHT_S = 1e-9
+"""The limit given a UAV whose battery allows no flight (the problem wants limits > 0)."""
+
+
+def _endurance(own: float, overrides: Mapping[str, float] | None, uav_id: str) -> float:
+    if overrides is None or uav_id not in overrides:
+        return own
+    return max(min(own, float(overrides[uav_id])), _NO_FLIGHT_S)
 
 
 def assignment_report(ma: MissionAssignment, *, wall_time_s: float | None = None) -> dict[str, Any]:
@@ -167,19 +181,27 @@ def greedy_routes(
     starts: Mapping[str, Sequence[float]],
     waypoints: Mapping[str, Sequence[float]],
     speeds: Mapping[str, float],
+    budgets: Mapping[str, float] | None = None,
 ) -> dict[str, list[str]]:
     """Nearest-first fallback (straight-line times): repeatedly give the waypoint that
-    ends earliest to the UAV that reaches it earliest."""
+    ends earliest to the UAV that reaches it earliest, never beyond a UAV's flight-time
+    budget [s] (``budgets``, by id; no entry: no limit). Waypoints no UAV can reach
+    within its budget are left out."""
     ends = {u: np.asarray(p, dtype=np.float64) for u, p in starts.items()}
     times = dict.fromkeys(starts, 0.0)
     routes: dict[str, list[str]] = {u: [] for u in starts}
+    limit = {u: float("inf") if budgets is None or u not in budgets else float(budgets[u])
+             for u in starts}
     left = dict(waypoints)
     while left and ends:
-        best = min(
-            ((times[u] + float(np.linalg.norm(np.asarray(q) - ends[u])) / speeds[u], u, w)
-             for u in ends for w, q in left.items()),
-        )
-        t, u, w = best
+        options = [
+            (t, u, w) for u in ends for w, q in left.items()
+            if (t := times[u] + float(np.linalg.norm(np.asarray(q) - ends[u])) / speeds[u])
+            <= limit[u]
+        ]
+        if not options:
+            break
+        t, u, w = min(options)
         routes[u].append(w)
         times[u] = t
         ends[u] = np.asarray(left.pop(w), dtype=np.float64)

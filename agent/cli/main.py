@@ -20,6 +20,7 @@ COMMANDS: dict[str, str] = {
     "agent": "agent.cli.cmd_agent",
     "assign": "agent.cli.cmd_assign",
     "certs": "agent.cli.cmd_certs",
+    "ctl": "agent.cli.cmd_ctl",
     "leader": "agent.cli.cmd_leader",
     "plan": "agent.cli.cmd_plan",
     "sim": "agent.cli.cmd_sim",
