@@ -1007,8 +1007,8 @@ class LeaderCore:
                 self._finish(now, stamp_ns)
                 return
             self.joined_in_progress = True
-            what = "resumed from the journal" if self.resumed else \
-                "joined a mission in progress"
+            what = "joined a mission in progress, resumed from the journal" if self.resumed \
+                else "joined a mission in progress"
             reason = (f"{what} (epochs up to {max(self.epoch, self.max_seen_epoch)}, "
                       f"{len(self.visits)} waypoints visited)")
         elif len(ready) == len(self.views):

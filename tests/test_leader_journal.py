@@ -101,7 +101,8 @@ def test_a_resumed_core_keeps_fly_refuses_replays_and_reassigns_what_is_left(
     assert r.core.phase is Phase.FLYING and r.core.epoch > d.core.epoch
     left = {w for route in r.core.routes.values() for w in route}
     assert left == set(r.core.unvisited) and len(r.core.visits) == 1
-    assert r.core.history[-1].reason.startswith("resumed from the journal")
+    assert r.core.history[-1].reason.startswith(
+        "joined a mission in progress, resumed from the journal")
 
 
 def test_a_torn_last_line_is_dropped_and_the_writer_starts_afresh(tmp_path: Path) -> None:
@@ -149,7 +150,7 @@ def test_a_journal_of_another_scenario_is_refused(tmp_path: Path) -> None:
     _, path = journaled(tmp_path)
     other = scenario_from_dict({**SMALL, "name": "other"})
     assert scenario_digest(other) != scenario_digest(SCENARIO)
-    with pytest.raises(JournalError, match="is of scenario 'small'.*not of 'other'"):
+    with pytest.raises(JournalError, match=r"is of scenario 'small'.*not of 'other'"):
         read_journal(path, other)
 
 

@@ -16,6 +16,8 @@ HELP = ("fly the whole swarm on this machine: the leader, one agent and one simu
 REFRESH_S = 1.0
 PLAIN_PERIOD_S = 5.0
 EXIT_INCOMPLETE = 1
+EXIT_ABORTED = 3
+"""The operator aborted the mission (--abort-at, or a `skein ctl abort`)."""
 EXIT_TERMINATED = 143
 _NOISE = ("Running HiGHS", "Includes third-party", "Copyright (c)")
 
@@ -52,6 +54,15 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--origin", action="append", default=[], metavar="UAV=LAT,LON,ALT",
                    help="a simulated UAV's EKF origin away from its home (skein sim --origin; "
                         "repeatable)")
+    p.add_argument("--no-go", action="store_true",
+                   help="do not send the operator's go at the start: the swarm waits on the "
+                        "ground for `skein ctl --zenoh OUT/config/zenoh-operator.json5 go`")
+    p.add_argument("--pause-at", type=float, metavar="T",
+                   help="skein ctl pause T wall seconds after the first assignment")
+    p.add_argument("--resume-at", type=float, metavar="T",
+                   help="skein ctl resume T wall seconds after the first assignment")
+    p.add_argument("--abort-at", type=float, metavar="T",
+                   help="skein ctl abort T wall seconds after the first assignment (exit 3)")
 
 
 class LogTail:
@@ -125,7 +136,8 @@ def run(args: argparse.Namespace) -> int:
         options = SwarmOptions(
             scenario=args.scenario, out_dir=out_dir, time_scale=args.time_scale,
             swarm=args.swarm, land=args.land, fleet_timeout_s=args.fleet_timeout,
-            record=not args.no_record, secure=not args.insecure,
+            record=not args.no_record, secure=not args.insecure, go=not args.no_go,
+            pause_at_s=args.pause_at, resume_at_s=args.resume_at, abort_at_s=args.abort_at,
             sim_args=(*(["--shared-origin"] if args.shared_origin else []),
                       *(x for h in args.home for x in ("--home", h)),
                       *(x for o in args.origin for x in ("--origin", o))))
@@ -190,6 +202,8 @@ def run(args: argparse.Namespace) -> int:
         for line in report.lines():
             say(line)
         say(f"summary: {out_dir / 'summary.json'}")
+        if code == EXIT_ABORTED:
+            return EXIT_ABORTED
         return 0 if code == 0 and report.ok else EXIT_INCOMPLETE
 
     try:

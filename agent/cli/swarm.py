@@ -13,7 +13,12 @@ that a Ctrl-C reaches this process only, and it stops them in order):
   it writes what each vehicle saw to OUT/logs/sim-stats.json (`--stats`), which the
   summary reads.
 - `skein agent --config OUT/config/<uav>.yaml` per UAV (config written here).
-- `skein leader SCENARIO` (its summary written to OUT/leader.json).
+- `skein leader SCENARIO` (its summary written to OUT/leader.json, its journal to
+  OUT/leader-journal.jsonl: a leader started again resumes from it).
+- `skein ctl ACTION` (the operator, on its own certificate): `go` at the start unless
+  `go=False`, then `pause`/`resume`/`abort` at `pause_at_s`/`resume_at_s`/`abort_at_s`
+  wall seconds after the first assignment; each one's output in OUT/logs/ctl-N-ACTION.log,
+  each outcome in `operator_log`, every CommandAck the hub sees in `acks`.
 
 Zenoh on loopback: this process is the hub (it outlives every child, so a leader can be
 killed and restarted, and it watches the mission for the display and the summary).
@@ -65,6 +70,7 @@ from comms.acl import swarm_access_control
 from comms.certs import OPERATOR_CN, write_swarm_certs
 from comms.config import free_local_port, loopback_settings, merge_settings, mtls_settings
 from comms.keys import KeyKind
+from comms.messages import CommandAck, ControlAction, FlightOrder
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
 from replay.sim.stats import StatsFileError
@@ -122,6 +128,17 @@ class SwarmOptions:
     python: str = sys.executable
     secure: bool = True
     """mTLS and access control with certificates made for the run (else plain TCP)."""
+    go: bool = True
+    """Send the operator's `go` (`skein ctl go`) at the start; False: the swarm waits for
+    an operator's `skein ctl go` (with OUT/config/zenoh-operator.json5)."""
+    pause_at_s: float | None = None
+    """`skein ctl pause` this many wall seconds after the first assignment."""
+    resume_at_s: float | None = None
+    """`skein ctl resume` this many wall seconds after the first assignment."""
+    abort_at_s: float | None = None
+    """`skein ctl abort` this many wall seconds after the first assignment."""
+    journal: bool = True
+    """The leader journals to OUT/leader-journal.jsonl (and a restarted one resumes)."""
 
     def __post_init__(self) -> None:
         if not (math.isfinite(self.time_scale) and 0 < self.time_scale <= MAX_TIME_SCALE):
@@ -129,6 +146,33 @@ class SwarmOptions:
                              f"got {self.time_scale}")
         if not (math.isfinite(self.fleet_timeout_s) and self.fleet_timeout_s > 0):
             raise SwarmError(f"fleet timeout must be > 0, got {self.fleet_timeout_s}")
+        for name in ("pause_at_s", "resume_at_s", "abort_at_s"):
+            value = getattr(self, name)
+            if value is not None and not (math.isfinite(value) and value >= 0):
+                raise SwarmError(f"{name.removesuffix('_s').replace('_', '-')} must be a "
+                                 f"time >= 0, got {value}")
+        if self.resume_at_s is not None and (self.pause_at_s is None or
+                                             self.resume_at_s <= self.pause_at_s):
+            raise SwarmError("resume-at needs a pause-at before it")
+
+    def operator_schedule(self) -> list[tuple[float, ControlAction]]:
+        """(seconds after the first assignment, action) of the scripted commands."""
+        plan = [(t, a) for t, a in ((self.pause_at_s, ControlAction.PAUSE),
+                                    (self.resume_at_s, ControlAction.RESUME),
+                                    (self.abort_at_s, ControlAction.ABORT)) if t is not None]
+        return sorted(plan, key=lambda p: p[0])
+
+
+@dataclass(frozen=True)
+class OperatorRun:
+    """One `skein ctl` child: what it was asked and what it said."""
+
+    action: str
+    started_s: float
+    """Wall seconds after the swarm started."""
+    exit_code: int
+    output: tuple[str, ...]
+    duration_s: float
 
 
 def _ephemeral_range() -> tuple[int, int]:
@@ -259,6 +303,18 @@ class LocalSwarm:
         self.leader: Child | None = None
         """The latest leader started."""
         self.leaders: list[Child] = []
+        self.agent_runs: list[Child] = []
+        """Every agent process started (restarts included)."""
+        self.operator_log: list[OperatorRun] = []
+        """Every `skein ctl` child, in order."""
+        self.acks: list[CommandAck] = []
+        """Every CommandAck seen on the swarm's keys."""
+        self.orders: dict[str, FlightOrder | None] = dict.fromkeys(self.uav_ids)
+        """The latest FlightOrder the leader sent each UAV."""
+        self.first_assigned_at: float | None = None
+        self._operator_task: asyncio.Task[None] | None = None
+        self._ctl_count = 0
+        self._ctl_children: list[Child] = []
         self.started_at: float | None = None
         self._reaper: asyncio.subprocess.Process | None = None
         self._zenoh_file = self.out / "config" / "zenoh-peer.json5"
@@ -301,10 +357,87 @@ class LocalSwarm:
             "--time-scale", f"{self.options.time_scale:g}", "--stats", str(self._sim_stats),
             *self.options.sim_args])
         for i, uav_id in enumerate(self.uav_ids):
-            config = self._write_agent_config(uav_id, self.base_port + i)
-            self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config),
-                                                             *self._insecure()])
+            self._write_agent_config(uav_id, self.base_port + i)
+            await self.start_agent(uav_id)
         await self.start_leader()
+        self._operator_task = asyncio.create_task(self._operate())
+
+    async def start_agent(self, uav_id: str) -> Child:
+        """Start `uav_id`'s agent (again, after `kill_agent`: on the same config)."""
+        current = self.agents.get(uav_id)
+        if current is not None and current.running:
+            raise SwarmError(f"the agent of {uav_id} is already running")
+        n = sum(1 for c in self.agent_runs if c.name.split("-")[0] == uav_id) + 1
+        config = self.out / "config" / f"{uav_id}.yaml"
+        child = await self._spawn(uav_id if n == 1 else f"{uav_id}-{n}",
+                                  ["agent", "--config", str(config), *self._insecure()])
+        self.agents[uav_id] = child
+        self.agent_runs.append(child)
+        return child
+
+    async def restart_agent(self, uav_id: str, sig: int = signal.SIGKILL) -> Child:
+        """Kill `uav_id`'s agent (SIGKILL by default), wait for it to exit, start it again."""
+        child = self.agents[uav_id]
+        child.send_signal(sig)
+        await child.wait(STOP_TIMEOUT_S)
+        return await self.start_agent(uav_id)
+
+    async def ctl(self, action: ControlAction | str, uav_id: str | None = None,
+                  wait_s: float = 30.0) -> OperatorRun:
+        """Run `skein ctl ACTION [UAV]` with the operator's config; its outcome."""
+        action = ControlAction(action)
+        self._ctl_count += 1
+        name = f"ctl-{self._ctl_count}-{action.value}"
+        args = ["ctl", "--zenoh", str(self._zenoh_path(OPERATOR_CN).resolve()),
+                *self._insecure(), "--swarm", self.options.swarm, "--wait", f"{wait_s:g}",
+                action.value, *([uav_id] if uav_id is not None else [])]
+        t0 = time.monotonic()
+        started = t0 - (self.started_at or t0)
+        child = await self._spawn(name, args)
+        self._ctl_children.append(child)
+        try:
+            code = await child.wait()
+        finally:
+            if child.running:  # cancelled: the swarm is stopping
+                await child.stop(signal.SIGTERM, timeout_s=2.0)
+            child.close_log()
+            self._forget_exited()
+        lines = tuple(line for line in child.log_text().splitlines() if line.strip())
+        run = OperatorRun(action.value + (f" {uav_id}" if uav_id else ""), round(started, 3),
+                          int(code if code is not None else -1), lines,
+                          round(time.monotonic() - t0, 3))
+        self.operator_log.append(run)
+        for line in lines:
+            self.log(f"operator: {line}")
+        return run
+
+    async def _operate(self) -> None:
+        """The scripted operator: go at the start, then the timed commands, each a `skein
+        ctl` of its own started on time (one still waiting for its ack does not delay the
+        next)."""
+        runs: list[asyncio.Task[OperatorRun]] = []
+        try:
+            if self.options.go:
+                runs.append(asyncio.create_task(self.ctl(
+                    ControlAction.GO, wait_s=max(60.0, self.options.fleet_timeout_s))))
+            schedule = self.options.operator_schedule()
+            while schedule and self.first_assigned_at is None:
+                if self.monitor.epoch >= 1:
+                    self.first_assigned_at = time.monotonic()
+                else:
+                    await asyncio.sleep(0.05)
+            for at, action in schedule:
+                assert self.first_assigned_at is not None
+                delay = self.first_assigned_at + at - time.monotonic()
+                if delay > 0:
+                    await asyncio.sleep(delay)
+                runs.append(asyncio.create_task(self.ctl(action)))
+                await asyncio.sleep(0.01)  # each its own command_id (time_ns), in order
+            await asyncio.gather(*runs)
+        finally:
+            for task in runs:
+                task.cancel()
+            await asyncio.gather(*runs, return_exceptions=True)
 
     def _hub_settings(self) -> dict[str, Any]:
         """The hub's zenoh settings; writes every child's zenoh file (and, secure, the
@@ -344,6 +477,17 @@ class LocalSwarm:
             if event.uav_id is not None:
                 monitor.on_token(event.uav_id, event.alive)
 
+        def on_ack(received: Received) -> None:
+            if isinstance(received.message, CommandAck) and len(self.acks) < 10_000:
+                self.acks.append(received.message)
+
+        def on_order(received: Received) -> None:
+            order = received.message
+            if isinstance(order, FlightOrder) and order.uav_id in self.orders:
+                self.orders[order.uav_id] = order
+
+        self._handles.append(hub.subscribe(keys.command_ack(), on_ack, loop=loop))
+        self._handles.append(hub.subscribe(keys.all_flight_orders(), on_order, loop=loop))
         for kind in (KeyKind.UAV_STATE, KeyKind.UAV_STATUS, KeyKind.UAV_VISIT):
             self._handles.append(hub.subscribe(keys.all_uavs(kind), on_message, loop=loop))
         self._handles.append(hub.subscribe(keys.all_assignments(), on_message, loop=loop))
@@ -398,12 +542,18 @@ class LocalSwarm:
                 "--swarm", self.options.swarm, "--fleet-timeout",
                 f"{self.options.fleet_timeout_s:g}",
                 "--summary", str((self.out / "leader.json").resolve()),
+                *(["--journal", str(self.journal_path.resolve())] if self.options.journal
+                  else []),
                 *self.options.leader_args]
         if self.options.land:
             args.append("--land")
         self.leader = await self._spawn(name, args)
         self.leaders.append(self.leader)
         return self.leader
+
+    @property
+    def journal_path(self) -> Path:
+        return self.out / "leader-journal.jsonl"
 
     def _insecure(self) -> list[str]:
         return [] if self.options.secure else ["--insecure"]
@@ -454,18 +604,22 @@ class LocalSwarm:
     async def stop_children(self, settle_s: float = 0.0) -> None:
         """Stop the leaders, then the agents (after `settle_s`; each publishes a last
         status as it stops), then the vehicles; each by SIGINT, SIGTERM, SIGKILL."""
+        operator, self._operator_task = self._operator_task, None
+        if operator is not None:
+            operator.cancel()
+            await asyncio.gather(operator, return_exceptions=True)
         await asyncio.gather(*(c.stop(signal.SIGTERM) for c in self.leaders))
         running = [c for c in self.agents.values() if c.running]
         if running and settle_s > 0:
             await asyncio.sleep(settle_s)
-        await asyncio.gather(*(c.stop() for c in self.agents.values()))
+        await asyncio.gather(*(c.stop() for c in self.agent_runs))
         if self.sim is not None:
             await self.sim.stop()
         for child in self._children():
             child.close_log()
 
     def _children(self) -> list[Child]:
-        children = [*self.agents.values(), *self.leaders]
+        children = [*self.agent_runs, *self.leaders, *self._ctl_children]
         if self.sim is not None:
             children.append(self.sim)
         return children
@@ -549,7 +703,15 @@ class LocalSwarm:
             offline_mission_time_s=offline_time, leader_summary=self.leader_summary(),
             vehicles=vehicles, wall_time_s=wall, leader_exit=leader_exit,
             plot=None if plot_path is None else str(plot_path), notes=notes)
-        (self.out / "summary.json").write_text(json.dumps(report.to_json(), indent=1) + "\n")
+        document = report.to_json()
+        document["operator"] = [
+            {"action": r.action, "t_s": r.started_s, "exit_code": r.exit_code,
+             "duration_s": r.duration_s, "output": list(r.output)} for r in self.operator_log]
+        document["acks"] = [
+            {"command_id": a.command_id, "action": a.action.value, "uav_id": a.uav_id,
+             "result": a.result.value, "detail": a.detail,
+             "applied_uav_ids": list(a.applied_uav_ids)} for a in self.acks]
+        (self.out / "summary.json").write_text(json.dumps(document, indent=1) + "\n")
         return report
 
 
@@ -557,6 +719,7 @@ __all__ = [
     "DEFAULT_SWARM",
     "Child",
     "LocalSwarm",
+    "OperatorRun",
     "SwarmError",
     "SwarmOptions",
     "free_udp_ports",
