@@ -74,7 +74,7 @@ class FakeAgent:
     @property
     def mode(self) -> AgentMode:
         if self.command is None:
-            return AgentMode.IDLE
+            return AgentMode.READY
         if self.command is Command.FLY and self.route:
             return AgentMode.FLYING
         return AgentMode.HOLDING
