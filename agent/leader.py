@@ -14,8 +14,11 @@ the asyncio runtime around the core.
 
 Decisions:
 
-- Fleet: a UAV is *present* while its liveliness token is alive, its latest state is
-  younger than `stale_after_s`, and it has not reported a fault mode (`FAULT_MODES`:
+- Fleet: a UAV is *present* while its liveliness token is alive and its latest state is
+  younger than `stale_after_s` (either lapse counts only once its latest state is older
+  than `link_grace_s`), it is not in a mode that takes it out at once (`OUT_MODES`:
+  taken over by the operator, returning, landing, landed), it was not sent home (abort,
+  battery), and it has not reported a fault mode (`FAULT_MODES`:
   failsafe, i.e. its autopilot link lost or the autopilot out of offboard, for longer
   than `failsafe_grace_s`; stalled, i.e. holding because planning misses its budget, for
   longer than `stall_grace_s`). Such
@@ -40,6 +43,22 @@ Decisions:
 - When every waypoint is visited, every present UAV is commanded to hold (or land) under
   a new epoch; the command is re-sent until each acknowledges it in its state (or
   `finish_timeout_s`), then the leader is done.
+- Operator (agent.leader_orders): each UAV has a standing FlightOrder (wait until the
+  operator's go; fly, pause, land, rtl), re-sent every `republish_period_s` and at once
+  on a change; every change takes the next order_seq. `on_command` applies the trust
+  rules (`CommandGate`), acks refused or accepted at once, and applied (every present
+  UAV concerned reports the order_seq) or timed out later. A UAV the operator took over
+  loses its waypoints at once and, released (`release`, or `resume` of that UAV),
+  rejoins as soon as it is ready again, unlike the standby of a fault. An abort of the
+  swarm (phase ABORTED) re-sends the abort orders until every UAV reports them or
+  `abort_timeout_s`, then the leader is done; an abort of one UAV sends it home.
+- Battery: each request carries each UAV's budget (its `flight_time_left_s` minus the
+  scenario's `reserve_s`), which the assignment keeps to; waypoints no budget reaches
+  are left unassigned (`unflyable`) and, once the rest is visited, the mission ends
+  incomplete. A fleet member whose budget falls short of its remaining route causes a
+  reassignment (once per epoch); one at its reserve is ordered home (RTL) and leaves.
+- Journal (agent.leader_journal): every epoch, visit, obstacle, order change and
+  accepted command is an event of the tick's Outbox; `restore` takes a journal back up.
 """
 
 from __future__ import annotations
@@ -351,6 +370,8 @@ class LeaderCore:
         """UAV → the epoch in which its battery was found short of its route."""
         self.resumed = False
         """Started on a journal of this mission."""
+        self.go_at: float | None = None
+        """Leader's clock at the operator's first go."""
         self._abort_epoch = False
 
     # --- events ---------------------------------------------------------------------
@@ -514,7 +535,10 @@ class LeaderCore:
                          f"{command.command_id}) accepted"
                          + (f": order {seq}" if seq is not None else ": orders unchanged"))
         self._acks.append((command, AckResult.ACCEPTED, "", ()))
-        self.commands.append((now, text, AckResult.ACCEPTED, ""))
+        if len(self.commands) < 4096:
+            self.commands.append((now, text, AckResult.ACCEPTED, ""))
+        if command.action is ControlAction.GO and self.go_at is None:
+            self.go_at = now
         self._events.append({"event": "command", "operator_id": command.operator_id,
                              "command_id": command.command_id,
                              "action": command.action.value, "uav_id": command.uav_id,
@@ -1253,11 +1277,13 @@ class LeaderCore:
     # --- report ---------------------------------------------------------------------
 
     def mission_time_s(self) -> float | None:
-        """From the first assignment to the last first visit (leader's clock); None for a
-        leader that joined a mission in progress (it did not see the start)."""
+        """From the first assignment, or the operator's go if later (the first assignment
+        is made on the ground, before it), to the last first visit (leader's clock); None
+        for a leader that joined a mission in progress (it did not see the start)."""
         if self.first_assigned_at is None or not self.complete or self.joined_in_progress:
             return None
-        return max(v.seen_at for v in self.visits.values()) - self.first_assigned_at
+        start = max(self.first_assigned_at, self.go_at or self.first_assigned_at)
+        return max(v.seen_at for v in self.visits.values()) - start
 
     def summary(self) -> LeaderSummary:
         return LeaderSummary(
