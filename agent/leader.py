@@ -640,6 +640,12 @@ class LeaderCore:
                 self.sent_home.setdefault(u, f"ordered to {order.phase.value} before the "
                                              "restart")
         self.gate.last_accepted.update(journal.last_commands)
+        if all(o.phase in HOME_PHASES for o in self.orders.orders.values()):
+            # restarted during an abort: finish it (re-send its orders until reported)
+            self.aborted = True
+            self._abort_at = now
+            self.phase = Phase.ABORTED
+            self._abort_epoch = True
         self._log.append(
             f"resumed from the journal: epoch {self.epoch}, {len(self.visits)} waypoints "
             f"visited, {len(self.obstacles)} obstacles, order {self.orders.seq}; listening "

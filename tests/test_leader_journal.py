@@ -25,6 +25,7 @@ from comms.messages import (
     ControlAction,
     FlightPhase,
     ObstacleDiscovered,
+    OperatorCommand,
 )
 from planner.scenario import scenario_from_dict
 from tests.test_leader import NO_LINK_GRACE, SCENARIO, SMALL, UAVS, arrive, state
@@ -176,3 +177,19 @@ def test_events_are_synced_lines_of_json(tmp_path: Path) -> None:
     assert [(c["command_id"], c["result"]) for c in commands][:2] == [(7, "accepted"),
                                                                       (8, "accepted")]
     assert os.stat(path).st_mode & 0o777 == 0o600
+
+
+def test_a_leader_restarted_during_an_abort_finishes_it(tmp_path: Path) -> None:
+    d, path = journaled(tmp_path)
+    journal = LeaderJournal(path)
+    d.core.on_command(OperatorCommand(operator_id="operator", command_id=9,
+                                      action=ControlAction.ABORT, stamp_ns=0), d.now)
+    out = LeaderCore.tick(d.core, d.now + 0.1, 0)  # not the journaled() writer, closed
+    journal.append(out.journal)
+    journal.close()
+    r = Ops(NO_LINK_GRACE)
+    r.core.restore(read_journal(path, SCENARIO).mission, r.now)
+    assert r.core.phase is Phase.ABORTED and r.core.aborted
+    r.join()
+    r.tick()
+    assert {o.phase for o in r.orders} == {FlightPhase.RTL}
