@@ -77,6 +77,7 @@ from agent.leader_orders import (
     OrderBook,
     PendingAck,
     ResumedMission,
+    StandingOrder,
     action_text,
 )
 from agent.trust import (
@@ -421,6 +422,9 @@ class LeaderCore:
         self._seen_epochs[state.uav_id] = max(self._seen_epochs.get(state.uav_id, 0),
                                               state.mission_epoch)
         self.orders.note_seen(state.uav_id, state.order_seq)
+        if 0 < state.order_seq <= self.orders.seen_seq and not self.resumed and \
+                self.orders.orders[state.uav_id].seq == 0:
+            self._adopt_order(state)
         if state.mission_epoch > 0 and self._in_progress_since is None and self.epoch == 0:
             self._in_progress_since = now
         for waypoint_id in state.visited_waypoint_ids:
@@ -432,6 +436,18 @@ class LeaderCore:
                 continue
             if uav_id != state.uav_id:
                 self._gossip(waypoint_id, uav_id, state.uav_id, now)
+
+    def _adopt_order(self, state: UavState) -> None:
+        """Restarted without a journal: take a UAV's order back from what it reports (the
+        order_seq it applied, a phase from its mode), so that this leader never re-sends
+        it an older order, and acks what it applies next. Its release count is unknown
+        (0): a UAV taken over before the restart is handed back by `release` only if it
+        was never released before (the journal keeps the count)."""
+        mode = state.mode
+        phase = {AgentMode.PAUSED: FlightPhase.PAUSE, AgentMode.RETURNING: FlightPhase.RTL,
+                 AgentMode.LANDING: FlightPhase.LAND, AgentMode.LANDED: FlightPhase.LAND,
+                 AgentMode.READY: FlightPhase.WAIT}.get(mode, FlightPhase.FLY)
+        self.orders.restore(state.uav_id, StandingOrder(phase, state.order_seq, 0))
 
     def on_visit(self, visit: WaypointVisited, now: float, now_ns: int | None = None) -> None:
         view = self.views.get(visit.uav_id)

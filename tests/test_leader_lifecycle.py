@@ -435,3 +435,19 @@ def test_a_battery_short_of_its_route_reassigns_once() -> None:
         d.refresh()
         d.tick()
     assert d.core.epoch == 2, "no reassignment loop"
+
+
+def test_a_leader_restarted_without_journal_takes_the_orders_back_from_the_states() -> None:
+    d = Ops(NO_LINK_GRACE)
+    for u, mode in (("u1", AgentMode.FLYING), ("u2", AgentMode.PAUSED),
+                    ("u3", AgentMode.FLYING)):
+        d.core.on_token(u, True, d.now)
+        d.core.on_state(replace(state(u, epoch=4, mode=mode), order_seq=7), d.now)
+    d.tick()
+    assert {o.uav_id: (o.phase, o.order_seq) for o in d.orders} == {
+        "u1": (FlightPhase.FLY, 7), "u2": (FlightPhase.PAUSE, 7), "u3": (FlightPhase.FLY, 7)}
+    cmd = d.command(ControlAction.RESUME, "u2")
+    assert d.order("u2").order_seq == 8, "above every order_seq the UAVs applied"
+    d.report_orders(("u2",))
+    d.tick()
+    assert AckResult.APPLIED in d.results(cmd.command_id)
