@@ -193,3 +193,17 @@ def test_a_leader_restarted_during_an_abort_finishes_it(tmp_path: Path) -> None:
     r.join()
     r.tick()
     assert {o.phase for o in r.orders} == {FlightPhase.RTL}
+
+
+def test_skein_leader_refuses_a_journal_of_another_scenario_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from agent.cli.main import main
+
+    _, path = journaled(tmp_path)
+    other = tmp_path / "other.yaml"
+    other.write_text(json.dumps({**SMALL, "name": "other"}))
+    before = path.read_bytes()
+    assert main(["leader", str(other), "--journal", str(path), "--insecure"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "--journal" in err[0] and "not of 'other'" in err[0], err
+    assert path.read_bytes() == before, "the journal is left alone"

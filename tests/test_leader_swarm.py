@@ -19,6 +19,7 @@ import json
 import signal
 import subprocess
 import sys
+import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
@@ -111,7 +112,10 @@ def test_the_leader_killed_mid_mission_resumes_from_its_journal(tmp_path: Path) 
             swarm.kill_leader(signal.SIGKILL)
             assert await first.wait(10) == -signal.SIGKILL
             epoch_before = swarm.monitor.epoch
+            t0 = time.monotonic()
             second = await swarm.start_leader()
+            await swarm.wait_for(lambda m: m.epoch > epoch_before, 60, "the resumed epoch")
+            print(f"restart to the resumed leader's first epoch: {time.monotonic() - t0:.1f} s")
             code = await swarm.wait_leader(120)
             await swarm.finish(offline=False, plot=False, leader_exit=code)
             text = second.log_text()

@@ -105,21 +105,12 @@ def run(args: argparse.Namespace) -> int:
 
     scenario = load_scenario(args.scenario)
     settings = settings_from_args(args)
-    journal: LeaderJournal | None = None
-    resume = None
+    found = None
     if args.journal is not None:
         try:
             found = read_journal(args.journal, scenario)
-            journal = LeaderJournal(args.journal)
-            if found.events == 0:
-                journal.append([start_event(scenario)])
-        except (JournalError, OSError) as exc:
+        except JournalError as exc:
             raise ScenarioError("--journal", str(exc)) from None
-        if found.dropped or found.torn:
-            print(f"journal {args.journal}: dropped {found.dropped} unreadable line(s)"
-                  + (", and a torn last line" if found.torn else ""), flush=True)
-        if found.resumable:
-            resume = found.mission
     try:
         for operator_id in settings.operator_ids:
             validate_id(operator_id, "--operator-id")
@@ -138,6 +129,21 @@ def run(args: argparse.Namespace) -> int:
     except (CommsConfigError, KeyExprError) as exc:
         raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "ids",
                             str(exc)) from None
+    journal: LeaderJournal | None = None
+    resume = None
+    if args.journal is not None and found is not None:
+        try:
+            journal = LeaderJournal(args.journal)
+            if found.events == 0:
+                journal.append([start_event(scenario)])
+        except OSError as exc:
+            session.close()
+            raise ScenarioError("--journal", f"{args.journal}: {exc}") from None
+        if found.dropped or found.torn:
+            print(f"journal {args.journal}: dropped {found.dropped} unreadable line(s)"
+                  + (", and a torn last line" if found.torn else ""), flush=True)
+        if found.resumable:
+            resume = found.mission
 
     def log(line: str) -> None:
         print(line, flush=True)
