@@ -209,3 +209,18 @@ def test_ctl_commands_the_swarm_through_the_leader_under_mtls_and_the_acl(
     assert ("abort", "applied") in commands
     orders = [e for e in events if e["event"] == "order"]
     assert orders[-1]["orders"]["u1"][0] == "rtl"
+
+
+def test_ctl_refuses_bad_usage_and_an_unauthenticated_config_in_one_line(
+        tmp_path: Path, capsys: pytest.CaptureFixture[str]) -> None:
+    from agent.cli.main import main
+
+    plain = tmp_path / "plain.json5"
+    plain.write_text(json.dumps({"mode": "client", "connect": {"endpoints": ["tcp/127.0.0.1:1"]}}))
+    for argv, needle in ((["ctl", "release", "--zenoh", str(plain)], "release needs the UAV"),
+                         (["ctl", "go", "--zenoh", str(plain)], "--insecure"),
+                         (["ctl", "go", "bad/id", "--zenoh", str(plain)], "UAV"),
+                         (["ctl", "go", "--zenoh", str(plain), "--wait", "0"], "--wait")):
+        assert main(argv) == 2, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and needle in err[0], (argv, err)
