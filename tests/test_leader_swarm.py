@@ -167,3 +167,18 @@ def test_a_weak_battery_is_sent_home_and_its_waypoints_flown_by_others(
             assert any(u != "u1" for u in summary["visited"].values())
 
     run(body)
+
+
+def test_the_operators_schedule_is_validated_and_ordered(tmp_path: Path) -> None:
+    from agent.cli.swarm import SwarmError
+
+    base = {"scenario": tmp_path / "s.yaml", "out_dir": tmp_path}
+    options = SwarmOptions(**base, abort_at_s=9.0, pause_at_s=1.0, resume_at_s=4.0)
+    assert options.operator_schedule() == [(1.0, ControlAction.PAUSE),
+                                           (4.0, ControlAction.RESUME),
+                                           (9.0, ControlAction.ABORT)]
+    assert SwarmOptions(**base).operator_schedule() == [] and SwarmOptions(**base).go
+    for bad in ({"resume_at_s": 2.0}, {"pause_at_s": 3.0, "resume_at_s": 2.0},
+                {"abort_at_s": -1.0}, {"pause_at_s": float("nan")}):
+        with pytest.raises(SwarmError):
+            SwarmOptions(**base, **bad)  # type: ignore[arg-type]
