@@ -315,6 +315,7 @@ class LocalSwarm:
         self._operator_task: asyncio.Task[None] | None = None
         self._ctl_count = 0
         self._ctl_children: list[Child] = []
+        self._agent_starts: dict[str, int] = {}
         self.started_at: float | None = None
         self._reaper: asyncio.subprocess.Process | None = None
         self._zenoh_file = self.out / "config" / "zenoh-peer.json5"
@@ -367,7 +368,8 @@ class LocalSwarm:
         current = self.agents.get(uav_id)
         if current is not None and current.running:
             raise SwarmError(f"the agent of {uav_id} is already running")
-        n = sum(1 for c in self.agent_runs if c.name.split("-")[0] == uav_id) + 1
+        n = self._agent_starts.get(uav_id, 0) + 1
+        self._agent_starts[uav_id] = n
         config = self.out / "config" / f"{uav_id}.yaml"
         child = await self._spawn(uav_id if n == 1 else f"{uav_id}-{n}",
                                   ["agent", "--config", str(config), *self._insecure()])
