@@ -16,9 +16,9 @@ from __future__ import annotations
 import asyncio
 import contextlib
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
 from dataclasses import dataclass
-from typing import TYPE_CHECKING
+from typing import TYPE_CHECKING, Any
 
 from agent.leader import AssignRequest, LeaderCore, LeaderSettings, LeaderSummary, Outbox
 from agent.leader_routes import solve_request
@@ -79,9 +79,15 @@ async def run_leader(
     last_dropped = 0
 
     rejections = core.rejections
-    session.decoder.prescreen = make_prescreen(  # the cheap rules before full decoding
+    screen = make_prescreen(  # the cheap rules before full decoding
         rejections, time.time_ns, current_epoch=lambda: core.epoch if core.epoch > 0 else None,
         limits=settings.trust)
+
+    def prescreen(key: str, document: Mapping[str, Any]) -> bool:
+        # an operator's command goes to the core's rules whole: a refusal is acked
+        return document.get("schema") == OperatorCommand.SCHEMA_NAME or screen(key, document)
+
+    session.decoder.prescreen = prescreen
 
     def on_state(received: Received) -> None:
         if isinstance(received.message, UavState):

@@ -4,8 +4,8 @@ their own certificates that apply the leader's flight orders as the lifecycle sa
 report the order_seq they applied; they do not fly). Checked: go / pause / abort relayed
 as orders and acknowledged (accepted, then applied); a command written with a UAV's
 certificate is dropped by the ACL (no answer); a forged command (an unknown operator id,
-a replayed command_id) refused and counted; the leader exits with its abort code, its
-journal holding the operator's commands."""
+a replayed command_id, a stamp in the future) refused, acked and counted; the leader
+exits with its abort code, its journal holding the operator's commands."""
 
 from __future__ import annotations
 
@@ -176,6 +176,14 @@ def test_ctl_commands_the_swarm_through_the_leader_under_mtls_and_the_acl(
             await until(lambda: any(a.command_id == 1 for a in acks), 5, "the replay's ack")
             refusal = next(a for a in acks if a.command_id == 1)
             assert refusal.result is AckResult.REFUSED and "command_replay" in refusal.detail
+            future = OperatorCommand(operator_id="operator", command_id=time.time_ns(),
+                                     action=ControlAction.ABORT,
+                                     stamp_ns=time.time_ns() + 3600 * 10**9)
+            operator.publish(future)
+            await until(lambda: any(a.command_id == future.command_id for a in acks), 5,
+                        "the future command's ack")
+            assert "future_stamp" in next(a for a in acks
+                                          if a.command_id == future.command_id).detail
             assert all(a.phase is not FlightPhase.RTL for a in agents.values())
 
             code, out = await ctl(configs[OPERATOR_CN], "abort")
@@ -203,6 +211,7 @@ def test_ctl_commands_the_swarm_through_the_leader_under_mtls_and_the_acl(
     assert document["aborted"] is True
     assert document["rejected"].get("unknown_operator") == 1
     assert document["rejected"].get("command_replay") == 1
+    assert document["rejected"].get("future_stamp") == 1
     events = [json.loads(line) for line in journal.read_text().splitlines()]
     commands = [(e["action"], e["result"]) for e in events if e["event"] == "command"]
     assert ("go", "accepted") in commands and ("go", "applied") in commands
