@@ -150,7 +150,7 @@ def test_a_weak_battery_is_sent_home_and_its_waypoints_flown_by_others(
     scenario.write_text(yaml.safe_dump({**SMALL, "planning": {"budget": 0.5},
                                         "reserve_s": 30.0}))
     options = SwarmOptions(scenario=scenario, out_dir=tmp_path / "out", time_scale=4.0,
-                           swarm="bat", record=False, sim_args=("--battery", "u1=0.05"))
+                           swarm="bat", record=False, sim_args=("--battery", "u1=0.02"))
 
     async def body() -> None:
         async with LocalSwarm(options, log=lambda _: None) as swarm:

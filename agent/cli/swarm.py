@@ -15,7 +15,8 @@ that a Ctrl-C reaches this process only, and it stops them in order):
 - `skein agent --config OUT/config/<uav>.yaml` per UAV (config written here).
 - `skein leader SCENARIO` (its summary written to OUT/leader.json, its journal to
   OUT/leader-journal.jsonl: a leader started again resumes from it).
-- `skein ctl ACTION` (the operator, on its own certificate): `go` at the start unless
+- `skein ctl ACTION` (the operator, on its own certificate): `go` once every UAV is ready
+  (or, after the fleet timeout, those that are) unless
   `go=False`, then `pause`/`resume`/`abort` at `pause_at_s`/`resume_at_s`/`abort_at_s`
   wall seconds after the first assignment; each one's output in OUT/logs/ctl-N-ACTION.log,
   each outcome in `operator_log`, every CommandAck the hub sees in `acks`.
@@ -70,7 +71,7 @@ from comms.acl import swarm_access_control
 from comms.certs import OPERATOR_CN, write_swarm_certs
 from comms.config import free_local_port, loopback_settings, merge_settings, mtls_settings
 from comms.keys import KeyKind
-from comms.messages import CommandAck, ControlAction, FlightOrder
+from comms.messages import AgentMode, CommandAck, ControlAction, FlightOrder
 from comms.session import Received, SwarmSession
 from planner.scenario import Scenario, load_scenario
 from replay.sim.stats import StatsFileError
@@ -413,6 +414,18 @@ class LocalSwarm:
             self.log(f"operator: {line}")
         return run
 
+    async def _wait_ready(self) -> None:
+        """Until every UAV reports `ready` (or, after `fleet_timeout_s`, at least one does),
+        as an operator waits before the go: an agent takes a go heard before it is ready
+        as one already in force, and waits for a new one."""
+        deadline = time.monotonic() + self.options.fleet_timeout_s
+        while True:
+            ready = [u for u, t in self.monitor.uavs.items()
+                     if t.state is not None and t.state.mode is AgentMode.READY]
+            if len(ready) == len(self.uav_ids) or (ready and time.monotonic() >= deadline):
+                return
+            await asyncio.sleep(0.1)
+
     async def _operate(self) -> None:
         """The scripted operator: go at the start, then the timed commands, each a `skein
         ctl` of its own started on time (one still waiting for its ack does not delay the
@@ -420,8 +433,8 @@ class LocalSwarm:
         runs: list[asyncio.Task[OperatorRun]] = []
         try:
             if self.options.go:
-                runs.append(asyncio.create_task(self.ctl(
-                    ControlAction.GO, wait_s=max(60.0, self.options.fleet_timeout_s))))
+                await self._wait_ready()
+                runs.append(asyncio.create_task(self.ctl(ControlAction.GO, wait_s=60.0)))
             schedule = self.options.operator_schedule()
             while schedule and self.first_assigned_at is None:
                 if self.monitor.epoch >= 1:
