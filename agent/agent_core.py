@@ -342,6 +342,8 @@ class AgentCore:
         self.rejections = RejectionCounter()
         """Well-formed messages the trust rules refused (:mod:`agent.trust`), by reason."""
         self._obstacle_gate = ObstacleGate()
+        self._leader_visits: set[str] = set()
+        """Waypoints the leader's assignments list as visited (by anyone)."""
         self.known_visits = VisitBook((v.id for v in scenario.vehicles),
                                       (w.id for w in scenario.waypoints))
         enlarged = scenario.enlarged_obstacles()
@@ -515,7 +517,10 @@ class AgentCore:
             return out
         if msg.uav_id == self.uav_id:
             self.known_visits.note_assignment(msg)  # whatever its epoch: visits are facts
-        decision = self.route.apply(msg, self.known_visits.waypoints)
+            # The leader's word (it checks each visit against the visitor's track): the
+            # only visits by others that take a waypoint off this UAV's route.
+            self._leader_visits.update(w for g in msg.known_visits for w in g.waypoint_ids)
+        decision = self.route.apply(msg, self._leader_visits)
         if decision.outcome is not AssignmentOutcome.ACCEPTED:
             self._drop_known(out)
         if decision.outcome is not AssignmentOutcome.ACCEPTED:
@@ -573,22 +578,24 @@ class AgentCore:
         if msg.uav_id != self.uav_id and not self._refused_stamp(msg.stamp_ns, unix_ns,
                                                                  f"state of {msg.uav_id}"):
             self.peers.add_state(msg, now)
-            # first hand only: a peer's known visits are not relayed (agent.trust)
-            if self.known_visits.note_all((msg.uav_id, w) for w in msg.visited_waypoint_ids):
-                return self._drop_known(Outbox())
+            # first hand only: a peer's known visits are not relayed (agent.trust); a
+            # peer's word alone never changes this UAV's route (a liar could empty it):
+            # the leader weighs it and strikes the waypoint under a new epoch
+            self.known_visits.note_all((msg.uav_id, w) for w in msg.visited_waypoint_ids)
         return Outbox()
 
     def on_visit(self, msg: WaypointVisited, now: float) -> Outbox:
         # Not recorded either: a visit report changes no solve, only what this agent's
-        # state tells a restarted leader (and which waypoints it need not fly).
-        if msg.uav_id != self.uav_id and self.known_visits.note_report(msg):
-            return self._drop_known(Outbox())
+        # state tells a restarted leader.
+        if msg.uav_id != self.uav_id:
+            self.known_visits.note_report(msg)
         return Outbox()
 
     def _drop_known(self, out: Outbox) -> Outbox:
-        """Take the waypoints now known visited (by anyone) off the route."""
+        """Take the waypoints the leader says are visited (its assignments' known visits,
+        re-sent at 1 Hz) off the route."""
         head = self.route.next_id
-        dropped = self.route.drop_visited(self.known_visits.waypoints)
+        dropped = self.route.drop_visited(self._leader_visits)
         if dropped:
             out.say(logging.INFO, f"{self.uav_id}: {' '.join(dropped)} visited by others: "
                                   "not flown")

@@ -3,10 +3,11 @@
 Rules (notes in the live protocol): an assignment older than the epoch flown is
 ignored, the same epoch re-sent is a no-op, a newer one replaces the route with
 its waypoints minus those this UAV has already visited (in any epoch) and minus every
-waypoint known visited by anyone (the caller's `known`: the assignment's `known_visits`
-and the agent's :class:`agent.visit_book.VisitBook`), so that an agent restarted
-mid-mission that hears the current epoch never flies a visited waypoint again; a visit
-learned later takes its waypoint off the route too (`drop_visited`). A visit
+waypoint the leader knows visited by anyone (the caller's `known`: the assignments'
+`known_visits`; a peer's own word never shortens a route, the leader checks it first), so
+that an agent restarted mid-mission that hears the current epoch never flies a visited
+waypoint again; a visit the leader learns later takes its waypoint off the route too
+(`drop_visited`). A visit
 is the offline mission's test (:func:`planner.navigator.visit_reached`, which
 :meth:`planner.navigator.Navigator.check_visit` uses): the next waypoint within ε
 (∞-norm) plus :data:`planner.navigator.VISIT_SLACK_M`.

@@ -115,7 +115,11 @@ def test_a_restarted_agent_takes_over_the_vehicle_in_the_air(tmp_path) -> None:
             assert agent.route.remaining == ("wp2", "wp3")
             await f.send(WaypointVisited(uav_id="uav2", waypoint_id="wp3", mission_epoch=1,
                                          stamp_ns=time.time_ns(), position_enu_m=(15.0, 25.0)))
-            # wp3, visited by uav2 meanwhile, is not flown again
+            # the leader, having checked uav2's visit against its track, re-sends the epoch
+            # with it: wp3, visited by uav2 meanwhile, is not flown again (uav2's own word
+            # would not have been enough)
+            await f.send(replace(f.assignment(1, ["wp1", "wp2", "wp3"]), known_visits=group_visits(
+                [("uav1", "wp1"), ("uav2", "wp3")])))
             await eventually(lambda: agent.route.visited == ("wp2",) and
                              not agent.route.remaining, 20.0, "route done")
             assert f.sim.stats.failsafe_count == 0

@@ -443,12 +443,17 @@ def test_a_restarted_agent_never_reflies_a_visited_waypoint(scenario: Scenario) 
     # the same epoch again (a re-send) changes nothing, nor re-adds anything
     core.on_assignment(_assignment(5, ["wp1", "wp2", "wp3"]), 1.0)
     assert core.route.remaining == ("wp3",)
-    # a visit learned later (another UAV's report) takes its waypoint off too
+    # a peer's word alone (its visit report, its state) never shortens the route: a liar
+    # could empty it; the leader checks the visit against the visitor's track first
     other = _core(scenario)
     other.on_assignment(_assignment(5, ["wp1", "wp3"]), 0.0)
     heard = other.on_visit(WaypointVisited(uav_id="uav2", waypoint_id="wp1", mission_epoch=5,
                                            stamp_ns=1, position_enu_m=WAYPOINTS["wp1"]), 0.5)
-    assert heard.replan and other.route.remaining == ("wp3",)
+    assert not heard.replan and other.route.remaining == ("wp1", "wp3")
+    assert other.known_visits.visited("wp1")  # kept, for a restarted leader
+    # the leader's re-sent epoch, with the visit in its known visits, takes it off
+    again = other.on_assignment(_assignment(5, ["wp1", "wp3"], known=(("uav2", "wp1"),)), 1.0)
+    assert again.replan and other.route.remaining == ("wp3",)
     assert other.route.visited == ()  # not this UAV's visit
 
 
