@@ -24,12 +24,20 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from agent.agent_config import MIN_STATE_RATE_HZ
 from comms.messages import AgentMode, PlannedHorizon, UavState
 from planner.horizon import OtherPlan
 from planner.navigator import resample_plan
 
 DT_TOLERANCE = 1e-6
 """Relative difference of two plans' `dt_s` still taken as the same step."""
+
+PEER_STATE_PERIOD_S = 1.0 / MIN_STATE_RATE_HZ
+"""The agent takes each peer's states at most about this often [s] (the subscription is
+thinned before decoding, `comms.session`): the lowest rate any agent may publish at, which
+every agent copes with anyway. What it uses of them (the stand-in of a holding peer, the
+off-plan check, their visits) is read once a step; full-rate states cost every agent the
+decoding of the whole swarm's N² traffic."""
 
 OFF_PLAN_M = 3.0
 """A peer whose state is farther than this from its plan (∞-norm) [m] no longer flies
@@ -129,4 +137,4 @@ class PeerTable:
         return bool(np.max(np.abs(expected[0] - here)) > OFF_PLAN_M)
 
 
-__all__ = ["PeerTable"]
+__all__ = ["PEER_STATE_PERIOD_S", "PeerTable"]

@@ -64,7 +64,7 @@ from agent.agent_core import (
 from agent.flight_recorder import AgentRecorder, NullRecorder, open_recorder
 from agent.frame_map import FrameMap, scenario_origin, start_error
 from agent.geofence import fence_areas
-from agent.peers import PeerTable
+from agent.peers import PEER_STATE_PERIOD_S, PeerTable
 from agent.planning_worker import PlanningWorker, PlanOutcome
 from agent.route import RouteState
 from agent.sdnotify import SdNotifier
@@ -297,7 +297,8 @@ class UavAgent:
         session.subscribe(keys.obstacle_map(), guarded(self._on_obstacle, safe))
         session.subscribe(keys.all_uavs(KeyKind.UAV_OBSTACLE), guarded(self._on_obstacle, safe))
         session.subscribe(keys.all_uavs(KeyKind.UAV_PLAN), guarded(self._on_plan, safe))
-        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), guarded(self._on_state, safe))
+        session.subscribe(keys.all_uavs(KeyKind.UAV_STATE), guarded(self._on_state, safe),
+                          min_interval_s=PEER_STATE_PERIOD_S)  # thinned: agent.peers
         session.subscribe(keys.all_uavs(KeyKind.UAV_VISIT), guarded(self._on_visit, safe))
 
     def _publish(self, message: Message) -> None:

@@ -522,7 +522,16 @@ class MavsdkVehicle:
             heading = self._telemetry.heading_ned_deg
             self._yaw_ned_deg = heading if heading is not None and math.isfinite(heading) else 0.0
         setpoint = VelocityNedYaw(north, east, down, self._yaw_ned_deg)
-        await self._act("velocity setpoint", lambda: offboard.set_velocity_ned(setpoint))
+        # MAVSDK's call only stores the setpoint and queues its message: made on the loop,
+        # not through the binding's executor (a thread round trip per setpoint, 20 Hz).
+        sync = getattr(offboard, "_plugin", None)
+        if sync is not None:
+            try:
+                sync.set_velocity_ned(setpoint)
+            except OffboardError as exc:
+                raise VehicleError(f"velocity setpoint failed: {exc.result.name}") from exc
+        else:
+            await self._act("velocity setpoint", lambda: offboard.set_velocity_ned(setpoint))
         self._counters = replace(
             self._counters,
             sent=self._counters.sent + 1,

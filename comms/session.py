@@ -13,6 +13,14 @@ to the loop with `call_soon_threadsafe`. Publishing never blocks on congestion (
 DROP policy) and nothing is cached for late joiners: senders re-send what must not be
 missed (the leader its assignments, agents their state with the visited waypoints).
 
+A subscription may be thinned (`min_interval_s`): of the samples on one key, those
+arriving sooner than that after the last message taken from the key are skipped before
+decoding (counted in `SwarmSession.thinned`, never used: a skipped payload is neither
+trusted nor validated). An agent takes its peers' states so, at the rate every agent
+must cope with anyway (the lowest state rate, 5 Hz), rather than at each one's
+publication rate: the N² traffic of a swarm costs half the decoding. A refused payload
+does not count as taken: the next sample on the key is decoded.
+
 Close the session (context manager or `close()`): zenoh keeps a process with declared
 callback subscribers alive at exit otherwise.
 """
@@ -50,6 +58,49 @@ class Received:
     key: str
     message: Message
     payload: bytes
+
+
+THIN_TOLERANCE = 0.75
+"""A thinned key takes a sample once this fraction of `min_interval_s` has passed since the
+last one taken: samples published at exactly the interval, arriving with some jitter, are
+all taken (at 10 Hz thinned to 5 Hz, one in two)."""
+THIN_MAX_KEYS = 4096
+"""Keys a thinner remembers; past that it forgets them all (a flood of made-up keys costs
+memory nowhere, at worst one more sample decoded per key)."""
+
+
+class Thinner:
+    """Per key, whether a sample arriving now is due (`due`) and when one was last taken
+    (`taken`); thread-safe (zenoh calls from its threads). Times: `time.monotonic()`."""
+
+    def __init__(self, min_interval_s: float, clock: Callable[[], float] = time.monotonic
+                 ) -> None:
+        if not (min_interval_s > 0 and min_interval_s < float("inf")):
+            raise ValueError(f"min_interval_s must be finite and > 0, got {min_interval_s!r}")
+        self.min_interval_s = min_interval_s
+        self._gap_s = THIN_TOLERANCE * min_interval_s
+        self._clock = clock
+        self._last: dict[str, float] = {}
+        self._lock = threading.Lock()
+        self.skipped = 0
+
+    def due(self, key: str) -> bool:
+        """Whether a sample on `key` arriving now is to be decoded (else counted skipped)."""
+        now = self._clock()
+        with self._lock:
+            last = self._last.get(key)
+            if last is not None and now - last < self._gap_s:
+                self.skipped += 1
+                return False
+            return True
+
+    def taken(self, key: str) -> None:
+        """A message on `key` was decoded and delivered: the next one waits."""
+        now = self._clock()
+        with self._lock:
+            if len(self._last) >= THIN_MAX_KEYS and key not in self._last:
+                self._last.clear()
+            self._last[key] = now
 
 
 # (priority, express) per key kind; congestion control is DROP for all: never block.
@@ -111,6 +162,7 @@ class SwarmSession:
         self._lock = threading.Lock()
         self._handles: list[Handle] = []
         self._publishers: dict[str, zenoh.Publisher] = {}
+        self._thinners: list[Thinner] = []
         self._closed = False
 
     @classmethod
@@ -260,21 +312,39 @@ class SwarmSession:
 
     # --- subscribing ---
 
-    def subscribe_in_thread(self, pattern: str, callback: Callable[[Received], object]) -> Handle:
-        """Call `callback(Received)` on zenoh's thread for every good message on `pattern`.
+    @property
+    def thinned(self) -> int:
+        """Samples skipped undecoded by the thinned subscriptions (`min_interval_s`)."""
+        with self._lock:
+            thinners = list(self._thinners)
+        return sum(t.skipped for t in thinners)
+
+    def subscribe_in_thread(self, pattern: str, callback: Callable[[Received], object], *,
+                            min_interval_s: float | None = None) -> Handle:
+        """Call `callback(Received)` on zenoh's thread for every good message on `pattern`
+        (with `min_interval_s`, at most about one per key per that many seconds: see the
+        module's docstring).
 
         The callback must be quick and thread-safe. Refused payloads are only counted.
         """
         self._check_open()
         decoder = self.decoder
+        thinner = None if min_interval_s is None else Thinner(min_interval_s)
+        if thinner is not None:
+            with self._lock:
+                self._thinners.append(thinner)
 
         def on_sample(sample: zenoh.Sample) -> None:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             key = str(sample.key_expr)
+            if thinner is not None and not thinner.due(key):
+                return
             payload = sample.payload.to_bytes()
             message = decoder.decode(key, payload)
             if message is not None:
+                if thinner is not None:
+                    thinner.taken(key)
                 callback(Received(key, message, payload))
 
         return self._declare_subscriber(pattern, on_sample)
@@ -285,8 +355,10 @@ class SwarmSession:
         callback: Callable[[Received], object],
         *,
         loop: asyncio.AbstractEventLoop | None = None,
+        min_interval_s: float | None = None,
     ) -> Handle:
-        """Call `callback(Received)` on the event loop's thread for every good message.
+        """Call `callback(Received)` on the event loop's thread for every good message
+        (thinned per key to about one per `min_interval_s`, if given).
 
         `loop` defaults to the running loop. The callback is a plain function; for
         coroutines use `subscription()` and iterate it in a task.
@@ -294,7 +366,8 @@ class SwarmSession:
         if inspect.iscoroutinefunction(callback):
             raise TypeError("callback must be a plain function; use subscription() for async")
         target = running_loop(loop)
-        return self.subscribe_in_thread(pattern, lambda item: post(target, callback, item))
+        return self.subscribe_in_thread(pattern, lambda item: post(target, callback, item),
+                                        min_interval_s=min_interval_s)
 
     def subscription(
         self, pattern: str, *, maxsize: int = 256, loop: asyncio.AbstractEventLoop | None = None
@@ -411,4 +484,4 @@ class SwarmSession:
         return queue
 
 
-__all__ = ["CommsError", "Handle", "Received", "SwarmSession"]
+__all__ = ["THIN_MAX_KEYS", "THIN_TOLERANCE", "CommsError", "Handle", "Received", "SwarmSession", "Thinner"]

@@ -138,6 +138,19 @@ def _check_unique(specs: Sequence[VehicleSpec]) -> None:
         raise SimSpecError(f"duplicate port in {[p for _, p in ports]}")
 
 
+COALESCE_S = 0.002
+"""A vehicle's telemetry is sent up to this late [s, link time]: the streams due within it
+(30 Hz position, 10 Hz global position and attitude ... fall due together, within float
+rounding) go out in one round, one datagram (`_update`), rather than one wake-up each."""
+
+
+def _update(vehicle: MavlinkVehicle) -> float:
+    """One round of a vehicle, its sends gathered into as few datagrams as fit
+    (`UdpLink.corked`)."""
+    with vehicle.link.corked():
+        return vehicle.update()
+
+
 class VehicleRunner:
     """Serves several vehicles from one thread until a stop event is set."""
 
@@ -149,15 +162,16 @@ class VehicleRunner:
         with selectors.DefaultSelector() as selector:
             for vehicle in self.vehicles.values():
                 selector.register(vehicle.link, selectors.EVENT_READ, vehicle)
-            wake = {id(v): v.update() for v in self.vehicles.values()}
+            wake = {id(v): _update(v) for v in self.vehicles.values()}
             while not stop.is_set():
                 now = self.clock.link_s()
-                timeout = min(max(min(wake.values(), default=now) - now, 0.0), _MAX_WAIT_S)
+                timeout = min(max(min(wake.values(), default=now) + COALESCE_S - now, 0.0),
+                              _MAX_WAIT_S)
                 ready = {id(key.data) for key, _ in selector.select(timeout)}
                 now = self.clock.link_s()
                 for vehicle in self.vehicles.values():
                     if id(vehicle) in ready or wake[id(vehicle)] <= now:
-                        wake[id(vehicle)] = vehicle.update()
+                        wake[id(vehicle)] = _update(vehicle)
 
     def close(self) -> None:
         for vehicle in self.vehicles.values():

@@ -7,14 +7,25 @@
 - `udpin:HOST:PORT`: listen on HOST:PORT and answer whoever sent last (for a
   MAVSDK connected with `udpout://HOST:PORT`). Nothing is sent until a first
   datagram arrives.
+
+`corked()` gathers what is sent inside it into as few datagrams as fit `MAX_BATCH_BYTES`
+(MAVLink over UDP may carry several messages a datagram; MAVSDK and pymavlink parse them
+all, in order): the simulator's telemetry of one round (position, global position,
+attitude ... due at the same tick) goes out in one system call instead of one each,
+which halves the sends of the simulator and the wake-ups of every receiver.
 """
 
 from __future__ import annotations
 
+import contextlib
 import socket
+from collections.abc import Iterator
 from dataclasses import dataclass
 
 _MAX_DATAGRAM = 65535
+MAX_BATCH_BYTES = 1200
+"""Largest datagram `corked()` makes of several messages [bytes]: under the 1500-byte MTU
+of a real link, and within MAVSDK's receive buffer. A message alone is sent as it is."""
 
 
 class LinkUrlError(ValueError):
@@ -55,6 +66,9 @@ class UdpLink:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setblocking(False)
         self.send_errors = 0
+        self.datagrams_sent = 0
+        self._batch: list[bytes] | None = None
+        self._batch_bytes = 0
         if self.address.direction == "udpout":
             self._sock.bind((self.address.host, 0))
             self.peer: tuple[str, int] | None = (self.address.host, self.address.port)
@@ -85,14 +99,51 @@ class UdpLink:
             out.append(data)
 
     def send(self, data: bytes) -> bool:
-        """Send to the peer; False if there is none yet or the send failed."""
+        """Send to the peer (corked: queue it for the batch); False if there is no peer yet
+        or the send failed."""
         if self.peer is None:
             return False
+        batch = self._batch
+        if batch is None:
+            return self._sendto(data)
+        if batch and self._batch_bytes + len(data) > MAX_BATCH_BYTES:
+            self._flush()
+        self._batch_bytes += len(data)
+        batch.append(data)
+        return True
+
+    @contextlib.contextmanager
+    def corked(self) -> Iterator[None]:
+        """Inside it, `send` queues; on leaving, the queue goes out in as few datagrams as
+        fit `MAX_BATCH_BYTES`, in order. Not re-entrant (an inner one is a no-op)."""
+        if self._batch is not None:
+            yield
+            return
+        self._batch, self._batch_bytes = [], 0
         try:
-            self._sock.sendto(data, self.peer)
+            yield
+        finally:
+            self._flush()
+            self._batch = None
+
+    def _flush(self) -> None:
+        batch = self._batch
+        if batch:
+            data = batch[0] if len(batch) == 1 else b"".join(batch)
+            batch.clear()
+            self._batch_bytes = 0
+            self._sendto(data)
+
+    def _sendto(self, data: bytes) -> bool:
+        peer = self.peer
+        if peer is None:
+            return False
+        try:
+            self._sock.sendto(data, peer)
         except OSError:
             self.send_errors += 1
             return False
+        self.datagrams_sent += 1
         return True
 
     def close(self) -> None:
