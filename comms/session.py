@@ -484,4 +484,5 @@ class SwarmSession:
         return queue
 
 
-__all__ = ["THIN_MAX_KEYS", "THIN_TOLERANCE", "CommsError", "Handle", "Received", "SwarmSession", "Thinner"]
+__all__ = ["THIN_MAX_KEYS", "THIN_TOLERANCE", "CommsError", "Handle", "Received", "SwarmSession",
+           "Thinner"]

@@ -9,8 +9,8 @@ import time
 
 import pytest
 
-from comms.codec import encode
 from comms.keys import KeyKind
+from comms.messages import UavState
 from comms.session import THIN_MAX_KEYS, THIN_TOLERANCE, Received, Thinner
 from tests.test_comms_codec import state
 from tests.test_comms_zenoh import eventually, run, swarm
@@ -85,8 +85,9 @@ def test_thinned_subscription_over_zenoh_decodes_fewer_and_counts_the_rest() -> 
             await eventually(lambda: len(all_got) == 40)
             await asyncio.sleep(0.2)
             for uav in ("uav2", "uav3"):
-                mine = [r for r in got if r.message.uav_id == uav]
-                assert mine and mine[0].message.stamp_ns == 1_700_000_000_000_000_000
+                mine = [r.message for r in got
+                        if isinstance(r.message, UavState) and r.message.uav_id == uav]
+                assert mine and mine[0].stamp_ns == 1_700_000_000_000_000_000
                 assert 7 <= len(mine) <= 13, len(mine)  # about 5 Hz of 10 Hz
             assert agent.thinned == 40 - len(got)
             # the skipped ones were never decoded: only the unthinned subscription's 40

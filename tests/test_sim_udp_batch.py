@@ -51,7 +51,8 @@ def test_corked_sends_batch_in_order_and_split_at_the_size_limit() -> None:
         assert b"".join(datagrams) == b"".join(packets[1:])
         assert all(len(d) <= MAX_BATCH_BYTES for d in datagrams)
         total = sum(len(p) for p in packets[1:])
-        assert total > MAX_BATCH_BYTES and 2 <= len(datagrams) <= total // (MAX_BATCH_BYTES - 80) + 1
+        assert total > MAX_BATCH_BYTES
+        assert 2 <= len(datagrams) <= total // (MAX_BATCH_BYTES - 80) + 1
         assert link.datagrams_sent == 2 + len(datagrams)
         parser = mavlink.MAVLink(None)
         texts = [m.text for d in datagrams for m in parser.parse_buffer(d) or []]
