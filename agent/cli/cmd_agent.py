@@ -1,4 +1,8 @@
-"""``skein agent --config FILE``: the onboard agent of one UAV (see agent.uav_agent)."""
+"""``skein agent --config FILE``: the onboard agent of one UAV (see agent.uav_agent).
+
+The agent's event loop is uvloop's (libuv): the same asyncio API, at a fraction of the
+cost per wake-up; an agent wakes some hundred times a second (telemetry, setpoints,
+its peers' messages handed over from zenoh's threads)."""
 
 from __future__ import annotations
 
@@ -34,6 +38,8 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
     import time
+
+    import uvloop
 
     from agent.agent_config import check_recording_dir, load_agent_config
     from agent.sdnotify import SdNotifier
@@ -73,7 +79,7 @@ def run(args: argparse.Namespace) -> int:
         await agent.run(stop)
 
     try:
-        asyncio.run(main())
+        uvloop.run(main())
     except CommsConfigError as exc:
         print(f"error: zenoh: {exc}", file=sys.stderr)
         return EXIT_BAD_INPUT
