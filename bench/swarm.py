@@ -11,19 +11,33 @@
    AgentStatus (`consecutive_overruns` > 0), or a "planning stalled" hold in an agent's
    log. Also: fallbacks (plans that were not proven optimal in time), the largest setpoint
    gaps (agent side, and as the vehicles received them), CPU per agent, load average.
-   The answer: the largest fleet flown with no missed budget (target >= 8).
+   The answer: the largest fleet flown with no missed budget (target: 16 UAVs on one
+   host with no missed budget and a largest setpoint gap at the vehicles under 100 ms, at
+   <= 5 % of a core per agent).
 
-    .venv/bin/python bench/swarm.py [--counts 2,4,8] [--seconds 60] [--skip-paper]
+CPU per process (% of one core, over the flight): every agent (mean and max), the
+simulator (one process for all vehicles), the leader, and this process, which is the
+launcher and the swarm's zenoh hub (`skein swarm`'s own).
+
+    .venv/bin/python bench/swarm.py [--counts 8,12,16] [--seconds 60] [--skip-paper]
+                                    [--repeat 1] [--wait-load 2.0]
+                                    [--swarm-option KEY=VALUE ...] [--hosts netns]
                                     [--json bench/results/swarm.json]
 
-The machine's 2 cores may be shared with other work: figures are noisy (the load average
-at the start of each run is reported with it).
+`--swarm-option` passes a field of `agent.cli.swarm.SwarmOptions` through (a YAML value,
+e.g. `secure=false`); `--hosts` is `--swarm-option hosts=...` for a launcher that has it.
+
+The machine's 2 cores may be shared with other work: figures are noisy. The load average
+at the start of each run is reported with it; `--wait-load L` waits (up to 5 min) for the
+1-minute load to fall under L before each run, and `--repeat K` flies each size K times
+and reports the medians.
 """
 
 from __future__ import annotations
 
 import argparse
 import asyncio
+import dataclasses
 import json
 import os
 import statistics
@@ -100,12 +114,45 @@ def solve_figures(path: Path, budget_s: float) -> dict[str, Any]:
             "solve_times_s": times, "resorts": resorts}
 
 
+SWARM_DEFAULTS: dict[str, Any] = {"time_scale": 1.0, "swarm": "bench", "record": True,
+                                   "fleet_timeout_s": 180.0}
+"""The bench's swarm options (`--swarm-option` overrides or adds to them)."""
+
+
+def swarm_option_names() -> set[str]:
+    return {f.name for f in dataclasses.fields(SwarmOptions)} - {"scenario", "out_dir"}
+
+
+def parse_swarm_options(items: list[str]) -> dict[str, Any]:
+    """KEY=VALUE pairs (YAML values) for SwarmOptions; ValueError for an unknown key."""
+    out: dict[str, Any] = {}
+    names = swarm_option_names()
+    for item in items:
+        key, sep, text = item.partition("=")
+        key = key.strip().replace("-", "_")
+        if not sep or key not in names:
+            raise ValueError(f"--swarm-option {item!r}: expected KEY=VALUE with KEY one of "
+                             f"{', '.join(sorted(names))}")
+        value = yaml.safe_load(text)
+        out[key] = tuple(value) if isinstance(value, list) else value
+    return out
+
+
+def wait_for_load(limit: float | None, timeout_s: float = 300.0) -> None:
+    """Wait until the 1-minute load average is under `limit` (at most `timeout_s`)."""
+    if limit is None:
+        return
+    deadline = time.monotonic() + timeout_s
+    while os.getloadavg()[0] >= limit and time.monotonic() < deadline:
+        time.sleep(5.0)
+
+
 async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
-              offline: bool) -> dict[str, Any]:
+              offline: bool, swarm_options: dict[str, Any] | None = None) -> dict[str, Any]:
     """Fly one swarm at time scale 1; stop at the end of the mission or after `seconds`
     of flight (from the first assignment)."""
-    options = SwarmOptions(scenario=scenario_path, out_dir=out, time_scale=1.0,
-                           swarm="bench", record=True, fleet_timeout_s=180.0)
+    settings = {**SWARM_DEFAULTS, **(swarm_options or {})}
+    options = SwarmOptions(scenario=scenario_path, out_dir=out, **settings)
     load = os.getloadavg()[0]
     async with LocalSwarm(options, log=lambda _: None) as swarm:
         await swarm.wait_for(lambda m: m.first_routes() is not None, 240, "an assignment")
@@ -113,6 +160,7 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
         pids = {u: c.pid for u, c in swarm.agents.items()}
         pids["leader"] = swarm.leader.pid if swarm.leader else None
         pids["sim"] = swarm.sim.pid if swarm.sim else None
+        pids["hub"] = os.getpid()  # the launcher: the zenoh hub, the monitor, this bench
         cpu0 = {k: cpu_s(p) for k, p in pids.items()}
         # the latest reading of each process and when: the leader exits before the end
         last = {k: (c, t0) for k, c in cpu0.items()}
@@ -158,6 +206,9 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
     return {
         "scenario": scenario.name,
         "uavs": len(swarm.uav_ids),
+        "hosts": str(settings.get("hosts", "local")),
+        "swarm_options": {k: v if isinstance(v, int | float | str | bool) else str(v)
+                          for k, v in (swarm_options or {}).items()},
         "load_average_at_start": round(load, 2),
         "complete": report.complete,
         "repeated_visits": dict(report.repeated_visits),
@@ -183,6 +234,7 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
         "cpu_pct": {k: None if v is None else round(v, 1) for k, v in cpu.items()},
         "cpu_pct_per_agent_mean": round(statistics.mean(agent_cpu), 1) if agent_cpu else None,
         "cpu_pct_per_agent_max": round(max(agent_cpu), 1) if agent_cpu else None,
+        "cpu_pct_all": round(sum(c for c in cpu.values() if c is not None), 1),
     }
 
 
@@ -191,17 +243,20 @@ def _fmt(x: Any, spec: str = ".1f") -> str:
 
 
 def print_table(runs: list[dict[str, Any]]) -> None:
-    columns = ("run", "uavs", "done", "mission s", "offline s", "ratio", "cpu/agent %",
-               "steps", "late", "ovr", "stall", "fallbk", "solve med/max ms", "gap ms a/v",
-               "load")
+    columns = ("run", "hosts", "uavs", "done", "mission s", "offline s", "ratio",
+               "cpu/agent %", "sim/ldr/hub %", "steps", "late", "ovr", "stall", "fallbk",
+               "solve med/max ms", "gap ms a/v", "load")
     rows = []
     for r in runs:
         done = "yes" if r["complete"] else f"{r['visited']}/{r['waypoints']}"
         overruns = sum(1 for v in r["max_consecutive_overruns"].values() if v > 0)
+        cpu = r["cpu_pct"]
         rows.append((
-            r["scenario"], str(r["uavs"]), done, _fmt(r["mission_time_s"]),
+            r["scenario"], r.get("hosts", "local"), str(r["uavs"]), done,
+            _fmt(r["mission_time_s"]),
             _fmt(r["offline_mission_time_s"]), _fmt(r["ratio_to_offline"], ".3f"),
             f"{_fmt(r['cpu_pct_per_agent_mean'])}/{_fmt(r['cpu_pct_per_agent_max'])}",
+            f"{_fmt(cpu.get('sim'))}/{_fmt(cpu.get('leader'))}/{_fmt(cpu.get('hub'))}",
             str(r["steps"]), str(r["over_budget_steps"]), str(overruns),
             str(sum(r["stalls"].values())), str(sum(r["fallbacks"].values())),
             f"{_fmt(r['solve_median_ms'], '.0f')}/{_fmt(r['solve_max_ms'], '.0f')}",
@@ -214,34 +269,106 @@ def print_table(runs: list[dict[str, Any]]) -> None:
         print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
     print("late: steps whose recorded solve took over 1.25 x the budget; ovr: agents that "
           "reported an overrun; stall: holds after two overruns in a row; gap a/v: largest "
-          "setpoint gap sent by the agents / received by the vehicles")
+          "setpoint gap sent by the agents / received by the vehicles; cpu: % of one core "
+          "(agents mean/max; simulator, leader, launcher with the zenoh hub)")
+
+
+MEDIAN_KEYS = ("cpu_pct_per_agent_mean", "cpu_pct_per_agent_max", "over_budget_steps",
+               "missed_budgets", "vehicle_max_setpoint_gap_ms", "agent_max_setpoint_gap_ms",
+               "load_average_at_start", "cpu_pct_all")
+
+
+def medians(runs: list[dict[str, Any]]) -> list[dict[str, Any]]:
+    """Per (scenario, hosts): the median of each figure over the repeats, with the count
+    of stalls, overruns and fallbacks summed per run first."""
+    groups: dict[tuple[str, str], list[dict[str, Any]]] = {}
+    for r in runs:
+        groups.setdefault((r["scenario"], r.get("hosts", "local")), []).append(r)
+    out = []
+    for (scenario, hosts), rs in groups.items():
+        row: dict[str, Any] = {"scenario": scenario, "hosts": hosts, "uavs": rs[0]["uavs"],
+                               "runs": len(rs)}
+        derived = {
+            "overruns": [sum(1 for v in r["max_consecutive_overruns"].values() if v > 0)
+                         for r in rs],
+            "stalls": [sum(r["stalls"].values()) for r in rs],
+            "fallbacks": [sum(r["fallbacks"].values()) for r in rs],
+            "cpu_pct_sim": [r["cpu_pct"].get("sim") for r in rs],
+            "cpu_pct_leader": [r["cpu_pct"].get("leader") for r in rs],
+            "cpu_pct_hub": [r["cpu_pct"].get("hub") for r in rs],
+        }
+        derived.update({k: [r.get(k) for r in rs] for k in MEDIAN_KEYS})
+        for k, values in derived.items():
+            vs = [v for v in values if v is not None]
+            row[k] = statistics.median(vs) if vs else None
+        out.append(row)
+    return out
+
+
+def print_medians(rows: list[dict[str, Any]]) -> None:
+    columns = ("run", "hosts", "uavs", "runs", "cpu/agent %", "sim/ldr/hub %", "late",
+               "ovr", "stall", "fallbk", "gap ms a/v", "load")
+    table = [(r["scenario"], r["hosts"], str(r["uavs"]), str(r["runs"]),
+              f"{_fmt(r['cpu_pct_per_agent_mean'])}/{_fmt(r['cpu_pct_per_agent_max'])}",
+              f"{_fmt(r['cpu_pct_sim'])}/{_fmt(r['cpu_pct_leader'])}/{_fmt(r['cpu_pct_hub'])}",
+              _fmt(r["over_budget_steps"], "g"), _fmt(r["overruns"], "g"),
+              _fmt(r["stalls"], "g"), _fmt(r["fallbacks"], "g"),
+              f"{_fmt(r['agent_max_setpoint_gap_ms'], '.0f')}/"
+              f"{_fmt(r['vehicle_max_setpoint_gap_ms'], '.0f')}",
+              _fmt(r["load_average_at_start"], ".2f")) for r in rows]
+    widths = [max(len(c), *(len(row[k]) for row in table)) for k, c in enumerate(columns)]
+    print("medians over the repeats:")
+    print("  ".join(c.rjust(w) for c, w in zip(columns, widths, strict=True)))
+    for row in table:
+        print("  ".join(v.rjust(w) for v, w in zip(row, widths, strict=True)))
 
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(description=__doc__.split("\n")[0])
-    parser.add_argument("--counts", default="2,4,8",
-                        help="fleet sizes of the scaling runs, comma-separated (default 2,4,8)")
+    parser.add_argument("--counts", default="8,12,16",
+                        help="fleet sizes of the scaling runs, comma-separated "
+                             "(default 8,12,16; 24 when it fits)")
     parser.add_argument("--seconds", type=float, default=60.0,
                         help="longest flight of each scaling run [s wall] (default 60)")
     parser.add_argument("--skip-paper", action="store_true", help="no paper-mission run")
     parser.add_argument("--work", type=Path,
                         help="keep configs, logs and recordings here (default: a temp dir)")
+    parser.add_argument("--repeat", type=int, default=1,
+                        help="fly each scaling size this many times; medians reported")
+    parser.add_argument("--wait-load", type=float, metavar="L",
+                        help="before each run, wait (up to 5 min) for the 1-minute load "
+                             "average to fall under L")
+    parser.add_argument("--swarm-option", action="append", default=[], metavar="KEY=VALUE",
+                        help="a SwarmOptions field for every run (YAML value); repeatable")
+    parser.add_argument("--hosts", metavar="KIND",
+                        help="the launcher's hosts (e.g. netns): --swarm-option hosts=KIND")
     parser.add_argument("--json", type=Path, default=REPO / "bench" / "results" / "swarm.json")
     args = parser.parse_args(argv)
     counts = [int(c) for c in args.counts.split(",") if c.strip()]
+    if args.repeat < 1:
+        parser.error("--repeat must be >= 1")
+    items = list(args.swarm_option) + ([f"hosts={args.hosts}"] if args.hosts else [])
+    try:
+        swarm_options = parse_swarm_options(items)
+    except ValueError as exc:
+        parser.error(f"{exc} (this launcher has no such option)")
 
     async def body(work: Path) -> list[dict[str, Any]]:
         runs = []
         if not args.skip_paper:
+            wait_for_load(args.wait_load)
             print(f"paper mission, time scale 1 ({PAPER.name}) ...", flush=True)
-            runs.append(await fly(PAPER, work / "paper", seconds=None, offline=True))
-        for n in counts:
-            path = work / f"lanes-{n}.yaml"
-            path.write_text(yaml.safe_dump(scaling_scenario(n)))
-            print(f"{n} UAVs, time scale 1, at most {args.seconds:g} s of flight ...",
-                  flush=True)
-            runs.append(await fly(path, work / f"lanes-{n}", seconds=args.seconds,
-                                  offline=False))
+            runs.append(await fly(PAPER, work / "paper", seconds=None, offline=True,
+                                  swarm_options=swarm_options))
+        for k in range(args.repeat):
+            for n in counts:
+                path = work / f"lanes-{n}.yaml"
+                path.write_text(yaml.safe_dump(scaling_scenario(n)))
+                wait_for_load(args.wait_load)
+                print(f"{n} UAVs, time scale 1, at most {args.seconds:g} s of flight "
+                      f"(load {os.getloadavg()[0]:.2f}) ...", flush=True)
+                runs.append(await fly(path, work / f"lanes-{n}-{k + 1}", seconds=args.seconds,
+                                      offline=False, swarm_options=swarm_options))
         return runs
 
     if args.work is not None:
@@ -252,12 +379,23 @@ def main(argv: list[str] | None = None) -> int:
             runs = asyncio.run(body(Path(tmp)))
     print()
     print_table(runs)
-    clean = [r["uavs"] for r in runs if r["scenario"].startswith("lanes-")
-             and r["missed_budgets"] == 0 and r["vehicle_failsafes"] == 0]
+    summary = medians([r for r in runs if r["scenario"].startswith("lanes-")])
+    if args.repeat > 1:
+        print()
+        print_medians(summary)
+    clean = [r["uavs"] for r in summary if r["missed_budgets"] == 0]
+    failsafe_free = {r["uavs"] for r in runs if r["scenario"].startswith("lanes-")
+                     and r["vehicle_failsafes"] == 0}
+    clean = [n for n in clean if n in failsafe_free]
+    gap_ok = [r["uavs"] for r in summary if r["missed_budgets"] == 0
+              and r["vehicle_max_setpoint_gap_ms"] is not None
+              and r["vehicle_max_setpoint_gap_ms"] < 100.0]
     paper = next((r for r in runs if r["scenario"] == "paper-2d"), None)
     verdict = {
         "largest_fleet_without_missed_budget": max(clean, default=0),
-        "target_fleet": 8,
+        "largest_fleet_without_missed_budget_and_gap_under_100ms": max(gap_ok, default=0),
+        "target_fleet": 16,
+        "target_cpu_pct_per_agent": 5.0,
         "paper_ratio_to_offline": None if paper is None else paper["ratio_to_offline"],
         "target_ratio": 1.10,
         "cores": os.cpu_count(),
@@ -268,11 +406,14 @@ def main(argv: list[str] | None = None) -> int:
         print(f"paper mission: live {paper['mission_time_s']:.1f} s against the offline "
               f"plan's {paper['offline_mission_time_s']:.1f} s "
               f"({(paper['ratio_to_offline'] - 1) * 100:+.1f} %, target within +10 %)")
-    print(f"largest fleet flown in real time without a missed budget: "
-          f"{verdict['largest_fleet_without_missed_budget']} UAVs (target >= 8) on "
-          f"{verdict['cores']} cores")
+    print(f"largest fleet flown in real time without a missed budget (median of the "
+          f"repeats): {verdict['largest_fleet_without_missed_budget']} UAVs, with a vehicle "
+          f"setpoint gap under 100 ms: "
+          f"{verdict['largest_fleet_without_missed_budget_and_gap_under_100ms']} (target 16) "
+          f"on {verdict['cores']} cores")
     args.json.parent.mkdir(parents=True, exist_ok=True)
-    args.json.write_text(json.dumps({"runs": runs, "verdict": verdict}, indent=1) + "\n")
+    args.json.write_text(json.dumps({"runs": runs, "medians": summary, "verdict": verdict},
+                                    indent=1) + "\n")
     print(f"wrote {args.json}")
     return 0
 
