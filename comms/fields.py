@@ -256,17 +256,19 @@ class Choice(Spec):
     def coerce(self, value: object, path: str, ctx: Ctx) -> StrEnum:
         if isinstance(value, self.enum):
             return value
-        allowed = [member.value for member in self.enum]
         if not isinstance(value, str):
             raise SchemaError(
-                "bad_type", path, f"must be one of {allowed}, got {_type_name(value)}"
+                "bad_type", path, f"must be one of {self._allowed()}, got {_type_name(value)}"
             )
         try:
             return self.enum(value)
         except ValueError:
             raise SchemaError(
-                "bad_value", path, f"must be one of {allowed}, got {value!r}"
+                "bad_value", path, f"must be one of {self._allowed()}, got {value!r}"
             ) from None
+
+    def _allowed(self) -> list[str]:  # only for the error text: not on every value
+        return [member.value for member in self.enum]
 
     def to_json(self, value: Any) -> Any:
         return value.value
@@ -394,6 +396,7 @@ def meta(rule: Spec, description: str = "") -> dict[str, Any]:
 
 
 _SPECS: dict[type, tuple[tuple[str, Spec, str], ...]] = {}  # memo of record_specs
+_NAMES: dict[tuple[type, frozenset[str]], frozenset[str]] = {}  # memo: field names + skip
 
 
 def record_specs(cls: type) -> tuple[tuple[str, Spec, str], ...]:
@@ -444,9 +447,11 @@ def record_from_mapping(
     """Build `cls` from a JSON object: the exact field set, every value checked. Its
     cross-field rules are queued in `ctx.pending`: call `ctx.check_pending()` after."""
     specs = record_specs(cls)
-    names = {name for name, _, _ in specs}
-    unknown = sorted(str(key) for key in set(value) - names - skip)
-    if unknown:
+    allowed = _NAMES.get((cls, skip))
+    if allowed is None:
+        allowed = _NAMES[(cls, skip)] = frozenset(name for name, _, _ in specs) | skip
+    if not allowed.issuperset(value.keys()):
+        unknown = sorted(str(key) for key in set(value) - allowed)
         raise SchemaError(
             "unknown_field", _join(path, unknown[0]), "is not a field of this message"
         )
