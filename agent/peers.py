@@ -34,10 +34,10 @@ DT_TOLERANCE = 1e-6
 
 PEER_STATE_PERIOD_S = 1.0 / MIN_STATE_RATE_HZ
 """The agent takes each peer's states at most about this often [s] (the subscription is
-thinned before decoding, `comms.session`): the lowest rate any agent may publish at, which
-every agent copes with anyway. What it uses of them (the stand-in of a holding peer, the
-off-plan check, their visits) is read once a step; full-rate states cost every agent the
-decoding of the whole swarm's N² traffic."""
+thinned after decoding, `comms.session`: bad ones are still dropped and counted): the
+lowest rate any agent may publish at, which every agent copes with anyway. What it uses of
+them (the stand-in of a holding peer, the off-plan check, their visits) is read once a
+step; full-rate states cost every agent's loop the handling of the swarm's N² traffic."""
 
 OFF_PLAN_M = 3.0
 """A peer whose state is farther than this from its plan (∞-norm) [m] no longer flies

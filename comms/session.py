@@ -13,13 +13,13 @@ to the loop with `call_soon_threadsafe`. Publishing never blocks on congestion (
 DROP policy) and nothing is cached for late joiners: senders re-send what must not be
 missed (the leader its assignments, agents their state with the visited waypoints).
 
-A subscription may be thinned (`min_interval_s`): of the samples on one key, those
-arriving sooner than that after the last message taken from the key are skipped before
-decoding (counted in `SwarmSession.thinned`, never used: a skipped payload is neither
-trusted nor validated). An agent takes its peers' states so, at the rate every agent
-must cope with anyway (the lowest state rate, 5 Hz), rather than at each one's
-publication rate: the N² traffic of a swarm costs half the decoding. A refused payload
-does not count as taken: the next sample on the key is decoded.
+A subscription may be thinned (`min_interval_s`): of the good messages on one key, those
+arriving sooner than that after the last one delivered are not handed to the loop
+(counted in `SwarmSession.thinned`). Every payload is still decoded first, so a malformed
+or lying one is dropped and counted as on any other subscription; what thinning saves
+is the hand-over and the handling on the loop. An agent takes its peers' states so, at
+the rate every agent must cope with anyway (the lowest state rate, 5 Hz), rather than
+at each one's publication rate.
 
 Close the session (context manager or `close()`): zenoh keeps a process with declared
 callback subscribers alive at exit otherwise.
@@ -85,7 +85,8 @@ class Thinner:
         self.skipped = 0
 
     def due(self, key: str) -> bool:
-        """Whether a sample on `key` arriving now is to be decoded (else counted skipped)."""
+        """Whether a good message on `key` arriving now is to be delivered (else counted
+        skipped)."""
         now = self._clock()
         with self._lock:
             last = self._last.get(key)
@@ -95,7 +96,7 @@ class Thinner:
             return True
 
     def taken(self, key: str) -> None:
-        """A message on `key` was decoded and delivered: the next one waits."""
+        """A message on `key` was delivered: the next one waits."""
         now = self._clock()
         with self._lock:
             if len(self._last) >= THIN_MAX_KEYS and key not in self._last:
@@ -314,7 +315,7 @@ class SwarmSession:
 
     @property
     def thinned(self) -> int:
-        """Samples skipped undecoded by the thinned subscriptions (`min_interval_s`)."""
+        """Good messages not delivered by the thinned subscriptions (`min_interval_s`)."""
         with self._lock:
             thinners = list(self._thinners)
         return sum(t.skipped for t in thinners)
@@ -338,14 +339,13 @@ class SwarmSession:
             if sample.kind != zenoh.SampleKind.PUT:
                 return
             key = str(sample.key_expr)
-            if thinner is not None and not thinner.due(key):
-                return
             payload = sample.payload.to_bytes()
-            message = decoder.decode(key, payload)
-            if message is not None:
-                if thinner is not None:
-                    thinner.taken(key)
-                callback(Received(key, message, payload))
+            message = decoder.decode(key, payload)  # always: a bad payload is counted
+            if message is None or (thinner is not None and not thinner.due(key)):
+                return
+            if thinner is not None:
+                thinner.taken(key)
+            callback(Received(key, message, payload))
 
         return self._declare_subscriber(pattern, on_sample)
 

@@ -1,6 +1,6 @@
 """Thinned subscriptions (comms.session.Thinner): per key at most about one message per
-interval, skipped samples never decoded, a refused payload never takes a key's turn; a
-real zenoh pair for the subscription itself."""
+interval delivered, every payload still decoded (a bad one dropped and counted, and it
+never takes a key's turn); a real zenoh pair for the subscription itself."""
 
 from __future__ import annotations
 
@@ -9,6 +9,7 @@ import time
 
 import pytest
 
+from comms.codec import encode
 from comms.keys import KeyKind
 from comms.messages import UavState
 from comms.session import THIN_MAX_KEYS, THIN_TOLERANCE, Received, Thinner
@@ -65,7 +66,7 @@ def test_thinner_forgets_keys_past_its_cap_and_refuses_bad_intervals() -> None:
 
 
 @pytest.mark.integration
-def test_thinned_subscription_over_zenoh_decodes_fewer_and_counts_the_rest() -> None:
+def test_thinned_subscription_over_zenoh_delivers_fewer_and_still_counts_bad_ones() -> None:
     async def body() -> None:
         async with swarm(2) as (hub, agent):
             got: list[Received] = []
@@ -78,9 +79,13 @@ def test_thinned_subscription_over_zenoh_decodes_fewer_and_counts_the_rest() -> 
             key = hub.keys.for_message(state("uav2"))
             hub.put_raw(key, b"{nope")  # refused: counted, and takes no turn
             await eventually(lambda: agent.decoder.dropped >= 2)
+            dropped_before = agent.decoder.dropped
             for k in range(20):  # 10 Hz for 2 s, two UAVs
                 for uav in ("uav2", "uav3"):
                     hub.publish(state(uav, stamp_ns=1_700_000_000_000_000_000 + k))
+                if k == 1:  # a bad payload right after a delivered one: still counted
+                    hub.put_raw(key, encode(state("uav2")).replace(b'"stamp_ns":', b'"x":1,'
+                                                                   b'"stamp_ns":'))
                 await asyncio.sleep(0.1)
             await eventually(lambda: len(all_got) == 40)
             await asyncio.sleep(0.2)
@@ -90,9 +95,10 @@ def test_thinned_subscription_over_zenoh_decodes_fewer_and_counts_the_rest() -> 
                 assert mine and mine[0].stamp_ns == 1_700_000_000_000_000_000
                 assert 7 <= len(mine) <= 13, len(mine)  # about 5 Hz of 10 Hz
             assert agent.thinned == 40 - len(got)
-            # the skipped ones were never decoded: only the unthinned subscription's 40
-            # and the thinned one's own went through the decoder
-            assert agent.decoder.decoded - decoded_before == 40 + len(got)
+            # every payload went through the decoder, on both subscriptions; the bad one
+            # was dropped and counted by each
+            assert agent.decoder.decoded - decoded_before == 2 * 40
+            assert agent.decoder.dropped - dropped_before == 2
 
     t0 = time.monotonic()
     run(body)
