@@ -107,7 +107,9 @@ def mtls_settings(
 ) -> dict[str, Any]:
     """Settings of a session over mutual TLS: it presents `certificate` (its common name
     is who it is to the router's access control, comms.acl) and trusts the CA `ca`.
-    A client connects to `connect`; a router (`mode` "router") listens on `listen`."""
+    A client connects to `connect`; a router (`mode` "router") listens on `listen` and,
+    given `connect`, also connects to other routers there, presenting the same certificate
+    (router-to-router links are mutually authenticated too)."""
     if mode not in ("client", "peer", "router"):
         raise CommsConfigError(f"mode must be client, peer or router, got {mode!r}")
     if lease_ms < 100:
@@ -115,7 +117,7 @@ def mtls_settings(
     paths = {"root_ca_certificate": str(ca), "enable_mtls": True}
     if mode == "router" or listen:
         paths |= {"listen_certificate": str(certificate), "listen_private_key": str(key)}
-    if mode != "router":
+    if mode != "router" or connect:
         paths |= {"connect_certificate": str(certificate), "connect_private_key": str(key)}
     return {
         "mode": mode,

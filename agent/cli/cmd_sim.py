@@ -43,6 +43,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="MAVLink system ids whose commands and setpoints the vehicles obey "
                         "(default: 1, the agent's MAVSDK, and 255, a ground station); others "
                         "are refused, counted and reported in a STATUSTEXT")
+    p.add_argument("--only", action="append", default=[], metavar="UAV",
+                   help="run only this UAV's vehicle (repeatable; default: every UAV), on "
+                        "the same port as in the whole fleet: one vehicle per host")
 
 
 def parse_home(text: str, flag: str = "--home") -> tuple[str, GeoPoint]:
@@ -82,7 +85,11 @@ def run(args: argparse.Namespace) -> int:
     except SimSpecError as exc:
         flag = "--home" if args.home else "--origin" if args.origin else "--no-global-origin"
         raise ScenarioError(flag, str(exc)) from None
-    specs = [replace(s, commanders=tuple(args.commanders)) for s in built]
+    unknown = sorted(set(args.only) - {s.uav_id for s in built})
+    if unknown:
+        raise ScenarioError("--only", f"no UAV {unknown[0]!r} in the scenario")
+    specs = [replace(s, commanders=tuple(args.commanders)) for s in built
+             if not args.only or s.uav_id in args.only]
     for spec in specs:
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}", flush=True)
     report_stats(run_vehicles(specs, args.time_scale), path=args.stats)

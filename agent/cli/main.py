@@ -24,6 +24,7 @@ COMMANDS: dict[str, str] = {
     "plan": "agent.cli.cmd_plan",
     "sim": "agent.cli.cmd_sim",
     "replay": "agent.cli.cmd_replay",
+    "router": "agent.cli.cmd_router",
     "plot": "agent.cli.cmd_plot",
     "swarm": "agent.cli.cmd_swarm",
     "import": "agent.cli.cmd_import",

@@ -1,0 +1,78 @@
+"""``skein router``: a zenoh router as a process of its own (the zenoh library in router
+mode; no separate zenohd binary needed).
+
+The config file is passed to zenoh whole (comms.config), with its mode forced to
+"router". Like `skein leader`, an unauthenticated config (plain TCP, TLS without mTLS;
+comms.security) is refused unless `--insecure` is given. It runs until SIGINT or SIGTERM;
+under systemd (`Type=notify`, `$NOTIFY_SOCKET`) it says READY=1 once the session is open
+and STOPPING=1 when it closes.
+"""
+
+from __future__ import annotations
+
+import argparse
+import sys
+from pathlib import Path
+
+HELP = ("run a zenoh router (router mode of the zenoh library) on a config file, until "
+        "SIGINT or SIGTERM")
+
+EXIT_TERMINATED = 0
+
+
+def add_arguments(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", type=Path, required=True, metavar="FILE",
+                   help="zenoh config file (JSON5, JSON or YAML); mode is set to router. "
+                        "Authenticated (mTLS: see `skein certs`) unless --insecure")
+    p.add_argument("--insecure", action="store_true",
+                   help="run on a config that does not authenticate its peers (plain TCP, "
+                        "or TLS without mTLS)")
+
+
+def run(args: argparse.Namespace) -> int:
+    import signal
+    import threading
+
+    import zenoh
+
+    from agent.sdnotify import SdNotifier
+    from comms.config import CommsConfigError, apply_overrides, config_from_file, zenoh_error_text
+    from comms.security import authentication_problem, insecure_text
+    from planner.fields import ScenarioError
+
+    try:
+        config = apply_overrides(config_from_file(args.config), {"mode": "router"})
+    except CommsConfigError as exc:
+        raise ScenarioError("--config", str(exc)) from None
+    problem = authentication_problem(config)
+    what = f"zenoh config {args.config}"
+    if problem is not None and not args.insecure:
+        raise ScenarioError("--config", insecure_text(what, problem))
+    if problem is not None:
+        print(f"warning: {what} is not authenticated ({problem}): running insecure",
+              file=sys.stderr, flush=True)
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: object) -> None:
+        stop.set()
+
+    for signum in (signal.SIGINT, signal.SIGTERM):
+        signal.signal(signum, on_signal)
+    try:
+        session = zenoh.open(config)
+    except zenoh.ZError as exc:
+        raise ScenarioError("--config", f"{args.config}: zenoh could not open the router: "
+                                        f"{zenoh_error_text(exc)}") from None
+    notifier = SdNotifier.from_environ()
+    try:
+        zid = str(session.info.zid())
+        print(f"router {zid} up ({args.config})", flush=True)
+        notifier.ready(f"router {zid}")
+        while not stop.wait(0.5):
+            pass
+        notifier.stopping("closing the router")
+        print("router stopping", flush=True)
+    finally:
+        session.close()
+        notifier.close()
+    return EXIT_TERMINATED
