@@ -73,6 +73,6 @@ def run(args: argparse.Namespace) -> int:
         notifier.stopping("closing the router")
         print("router stopping", flush=True)
     finally:
-        session.close()
+        session.close()  # type: ignore[no-untyped-call]  # zenoh: untyped
         notifier.close()
     return EXIT_TERMINATED
