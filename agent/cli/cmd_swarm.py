@@ -8,6 +8,9 @@ from pathlib import Path
 from typing import TYPE_CHECKING, TextIO
 
 if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from agent.cli.swarm import LocalSwarm, SwarmOptions
     from agent.cli.swarm_monitor import SwarmMonitor
 
 HELP = ("fly the whole swarm on this machine: the leader, one agent and one simulated vehicle "
@@ -49,6 +52,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                         "--shared-origin); default: each at its own home, as PX4's")
     p.add_argument("--home", action="append", default=[], metavar="UAV=LAT,LON,ALT",
                    help="a simulated UAV's home and EKF origin (skein sim --home; repeatable)")
+    p.add_argument("--hosts", choices=("local", "netns"), default="local",
+                   help="local: every process on this host, this process the zenoh hub "
+                        "(default); netns: each UAV and the ground station a network "
+                        "namespace with its own zenoh router (root only; "
+                        "agent.cli.swarm_net)")
     p.add_argument("--origin", action="append", default=[], metavar="UAV=LAT,LON,ALT",
                    help="a simulated UAV's EKF origin away from its home (skein sim --origin; "
                         "repeatable)")
@@ -118,6 +126,15 @@ def run(args: argparse.Namespace) -> int:
     from agent.cli.swarm import LocalSwarm, SwarmError, SwarmOptions
     from planner.fields import ScenarioError
 
+    if args.hosts == "netns":
+        from agent.cli.swarm_hosts import netns_problem
+
+        problem = netns_problem()
+        if problem is not None:
+            print(f"error: --hosts netns {problem}", file=sys.stderr)
+            return 2
+        if args.insecure:
+            raise ScenarioError("--hosts netns", "runs on mTLS only (no --insecure)")
     out_dir = args.out if args.out is not None else Path("out") / f"swarm-{args.scenario.stem}"
     if not args.timeout > 0:
         raise ScenarioError("--timeout", f"must be > 0, got {args.timeout:g}")
@@ -149,7 +166,8 @@ def run(args: argparse.Namespace) -> int:
                 task.cancel()
 
         loop.add_signal_handler(signal.SIGTERM, on_sigterm)
-        swarm = LocalSwarm(options, log=say)
+        swarm = LocalSwarm(options, log=say) if args.hosts == "local" else \
+            _netns_swarm(options, say)
         display = Display(sys.stdout, options.time_scale)
         say(f"swarm {options.swarm}: {len(swarm.uav_ids)} UAVs, "
             f"{len(swarm.scenario.waypoints)} waypoints, time scale {options.time_scale:g}, "
@@ -199,3 +217,9 @@ def run(args: argparse.Namespace) -> int:
             say("terminated: every child stopped")
             return EXIT_TERMINATED
         raise
+
+
+def _netns_swarm(options: SwarmOptions, log: Callable[[str], None]) -> LocalSwarm:
+    from agent.cli.swarm_net import NetnsSwarm
+
+    return NetnsSwarm(options, log=log)

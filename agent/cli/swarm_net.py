@@ -1,0 +1,333 @@
+"""The swarm across hosts, each host a network namespace on this machine
+(`skein swarm SCENARIO --hosts netns`, root only).
+
+    async with NetnsSwarm(SwarmOptions(scenario=..., out_dir=...)) as swarm:
+        swarm.net.cut("uav1", "ground")      # agent.cli.swarm_hosts
+        code = await swarm.wait_leader(timeout_s=120)
+
+What it builds (agent.cli.swarm_hosts, agent.cli.swarm_net_config):
+
+- a bridge in the root namespace and one namespace per host, each with a veth pair onto
+  the bridge; addresses from a private /24 (ground .1, the UAVs .2, .3, ...; this
+  process, the bridge, .254);
+- the ground host: its router and the leader; each UAV host: its router, its simulated
+  vehicle (`skein sim --only UAV`, MAVLink on the host's loopback) and its agent. Every
+  router is a `skein router` process; the agents and the leader are clients of their
+  own host's router, and the routers form a mesh (each to the ground and to every UAV
+  before it), mTLS everywhere, the mesh's access control in every router;
+- this process, in the root namespace, is a read-only client of the ground router on the
+  operator's certificate (the display and the summary).
+
+Configs and certificates go to OUT/config (zenoh-router-<host>.json5, zenoh-<name>.json5,
+tls/), logs to OUT/logs, each vehicle's figures to OUT/logs/sim-<uav>-stats.json (merged
+into sim-stats.json for the summary).
+
+Tear-down: children by SIGINT, SIGTERM, SIGKILL as in the local swarm, then the routers,
+then anything left in the namespaces is killed and the namespaces, veths and bridge are
+deleted. A reaper process (its own process group) holds the list of process groups,
+namespaces and links; if this process dies without tearing down (even by SIGKILL), the
+reaper sees its pipe close and does it.
+"""
+
+from __future__ import annotations
+
+import asyncio
+import contextlib
+import json
+import signal
+import time
+from collections.abc import Callable, Sequence
+from pathlib import Path
+from typing import Any
+
+from agent.cli.swarm import Child, LocalSwarm, SwarmError, SwarmOptions
+from agent.cli.swarm_hosts import HostNetwork, NetnsError
+from agent.cli.swarm_net_config import (
+    GROUND,
+    MeshPlan,
+    client_settings,
+    endpoint,
+    mesh_access_control,
+    router_cn,
+    router_settings,
+    write_json5,
+    write_mesh_certs,
+)
+from comms.certs import OPERATOR_CN, SwarmCerts
+from comms.session import SwarmSession
+from replay.sim.fleet import DEFAULT_BASE_PORT
+
+ROUTER_UP_TIMEOUT_S = 20.0
+
+_REAPER = """
+import os, signal, subprocess, sys, time
+groups, spaces, links = set(), [], []
+for line in sys.stdin:
+    word = line.split()
+    if len(word) == 2 and word[0] == "add":
+        groups.add(int(word[1]))
+    elif len(word) == 2 and word[0] == "del":
+        groups.discard(int(word[1]))
+    elif len(word) == 2 and word[0] == "ns":
+        spaces.append(word[1])
+    elif len(word) == 2 and word[0] == "link":
+        links.append(word[1])
+    elif word == ["done"]:
+        sys.exit(0)
+for sig in (signal.SIGTERM, signal.SIGKILL):
+    for g in groups:
+        try:
+            os.killpg(g, sig)
+        except (ProcessLookupError, PermissionError):
+            pass
+    if groups and sig == signal.SIGTERM:
+        time.sleep(2.0)
+for ns in spaces:
+    pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
+    for pid in pids.stdout.split():
+        try:
+            os.kill(int(pid), signal.SIGKILL)
+        except (ProcessLookupError, ValueError):
+            pass
+for ns in reversed(spaces):
+    subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+for link in reversed(links):
+    subprocess.run(["ip", "link", "del", link], capture_output=True)
+"""
+
+
+class NetnsSwarm(LocalSwarm):
+    """The swarm of `options` with every host in a network namespace of its own."""
+
+    def __init__(self, options: SwarmOptions, *, log: Callable[[str], None] = print) -> None:
+        if not options.secure:
+            raise SwarmError("the namespace swarm runs on mTLS only (no --insecure)")
+        super().__init__(options, log=log)
+        self.hosts = (GROUND, *self.uav_ids)
+        self.net = HostNetwork(self.hosts)
+        self.plan = MeshPlan(self.hosts, self.net.addresses())
+        self.routers: dict[str, Child] = {}
+        self.sims: dict[str, Child] = {}
+        self.timings: dict[str, float] = {}
+        """Set-up durations [s]: network, routers, start (all, until the leader started)."""
+        self._router_starts: dict[str, int] = {}
+        self._certs: SwarmCerts | None = None
+        self._torn_down = False
+
+    # --- start ----------------------------------------------------------------------
+
+    async def start(self) -> None:
+        t0 = time.monotonic()
+        loop = asyncio.get_running_loop()
+        for sub in ("config", "logs"):
+            (self.out / sub).mkdir(parents=True, exist_ok=True)
+        self._reaper = await asyncio.create_subprocess_exec(
+            self.options.python, "-c", _REAPER, stdin=asyncio.subprocess.PIPE,
+            stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
+            process_group=0)
+        try:
+            self.net.create(self._announce)  # ~0.1 s of ip commands; nothing else runs yet
+        except NetnsError as exc:
+            raise SwarmError(f"could not build the host network: {exc}") from None
+        self.timings["network_s"] = time.monotonic() - t0
+        self._write_configs()
+        t1 = time.monotonic()
+        for host in self.hosts:  # the ground first: the others connect to it
+            await self.start_router(host, wait=False)
+        await asyncio.gather(*(self.wait_router(h) for h in self.hosts))
+        self.timings["routers_s"] = time.monotonic() - t1
+        assert self._certs is not None
+        self.hub = SwarmSession.open(
+            client_settings(self._certs, OPERATOR_CN, endpoint(self.net[GROUND].address)),
+            self.options.swarm)
+        self._watch(self.hub, loop)
+        self.started_at = time.monotonic()
+        self.base_port = DEFAULT_BASE_PORT
+        stats = self.out / "logs"
+        for uav_id in self.uav_ids:
+            self.sims[uav_id] = await self._spawn(f"sim-{uav_id}", [
+                "sim", str(self.scenario_path), "--only", uav_id,
+                "--base-port", str(self.base_port),
+                "--time-scale", f"{self.options.time_scale:g}",
+                "--stats", str(stats / f"sim-{uav_id}-stats.json"), *self.options.sim_args])
+        self.sim = self.sims[self.uav_ids[0]]
+        for i, uav_id in enumerate(self.uav_ids):
+            config = self._write_agent_config(uav_id, self.base_port + i)
+            self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
+        await self.start_leader()
+        self.timings["start_s"] = time.monotonic() - t0
+
+    def _announce(self, kind: str, name: str) -> None:
+        """Tell the reaper about a namespace or link before it is made."""
+        reaper = self._reaper
+        if reaper is not None and reaper.stdin is not None:
+            reaper.stdin.write(f"{kind} {name}\n".encode())
+
+    def _write_configs(self) -> None:
+        config = self.out / "config"
+        certs = write_mesh_certs(self._tls_dir, self.options.swarm, self.uav_ids,
+                                 self.plan.addresses)
+        self._certs = certs
+        acl = mesh_access_control(self.options.swarm, self.uav_ids,
+                                  [router_cn(h) for h in self.hosts])
+        for host in self.hosts:
+            write_json5(config / f"zenoh-router-{host}.json5",
+                        router_settings(certs, self.plan, host, acl))
+        local = endpoint("127.0.0.1", self.plan.port(GROUND))
+        for name in (*self.uav_ids, "leader"):
+            write_json5(self._zenoh_path(name), client_settings(certs, name, local))
+        write_json5(self._zenoh_path(OPERATOR_CN),
+                    client_settings(certs, OPERATOR_CN, endpoint(self.net[GROUND].address)))
+
+    def host_of(self, child: str) -> str:
+        """The host a child runs on, by its name."""
+        for prefix in ("router-", "sim-"):
+            if child.startswith(prefix) and child[len(prefix):] in self.net.hosts:
+                return child[len(prefix):]
+        if child in self.uav_ids:
+            return child
+        return GROUND  # the leader(s)
+
+    async def _spawn(self, name: str, args: Sequence[str]) -> Child:
+        host = self.net[self.host_of(name)]
+        child = Child(name, [*host.exec_prefix(), self.options.python, "-m", "agent.cli",
+                             *args], self.out / "logs" / f"{name}.log")
+        await child.start()
+        if self._reaper is not None and self._reaper.stdin is not None and child.pid:
+            self._registered.add(child.pid)
+            self._reaper.stdin.write(f"add {child.pid}\n".encode())
+            with contextlib.suppress(ConnectionError):
+                await self._reaper.stdin.drain()
+        return child
+
+    async def start_router(self, host: str, *, wait: bool = True) -> Child:
+        """Start `host`'s router (again, after `kill_router`)."""
+        old = self.routers.get(host)
+        if old is not None and old.running:
+            raise SwarmError(f"the router of {host} is already running")
+        if old is not None:
+            await old.stop()
+        config = self.out / "config" / f"zenoh-router-{host}.json5"
+        child = await self._spawn(f"router-{host}", ["router", "--config", str(config)])
+        self._router_starts[host] = len(child.log_text().splitlines())
+        self.routers[host] = child
+        if wait:
+            await self.wait_router(host)
+        return child
+
+    async def wait_router(self, host: str, timeout_s: float = ROUTER_UP_TIMEOUT_S) -> None:
+        """Wait until `host`'s router says it is up (in its log, after its latest start)."""
+        child = self.routers[host]
+        skip = self._router_starts.get(host, 0)
+        deadline = time.monotonic() + timeout_s
+        while not any(" up (" in line
+                      for line in child.log_text().splitlines()[skip:]):
+            if not child.running:
+                raise SwarmError(f"the router of {host} exited (code {child.returncode}); "
+                                 f"see {child.log_path}")
+            if time.monotonic() >= deadline:
+                raise SwarmError(f"the router of {host} was not up after {timeout_s:g} s")
+            await asyncio.sleep(0.05)
+
+    def kill_router(self, host: str, sig: int = signal.SIGKILL) -> None:
+        self.routers[host].send_signal(sig)
+
+    def cpu_by_child(self) -> dict[str, float]:
+        """CPU seconds used so far by each running child (name -> s)."""
+        used: dict[str, float] = {}
+        for child in self._children():
+            if child.running and child.pid is not None:
+                cpu = cpu_seconds(child.pid)
+                if cpu is not None:
+                    used[child.name] = cpu
+        return used
+
+    # --- running --------------------------------------------------------------------
+
+    def check_children(self) -> None:
+        self._forget_exited()
+        for uav_id, sim in self.sims.items():
+            if not sim.running:
+                raise SwarmError(f"the simulated vehicle of {uav_id} exited (code "
+                                 f"{sim.returncode}); see {sim.log_path}")
+
+    def _children(self) -> list[Child]:
+        return [*self.agents.values(), *self.leaders, *self.sims.values(),
+                *self.routers.values()]
+
+    # --- the end --------------------------------------------------------------------
+
+    async def stop_children(self, settle_s: float = 0.0) -> None:
+        """Stop the leaders, the agents, the vehicles (as the local swarm), then merge the
+        vehicles' figures into one file for the summary. The routers stay (close)."""
+        await super().stop_children(settle_s)
+        await asyncio.gather(*(c.stop() for c in self.sims.values()))
+        for child in self._children():
+            child.close_log()
+        self._merge_sim_stats()
+
+    def _merge_sim_stats(self) -> None:
+        merged: dict[str, Any] = {}
+        vehicles: dict[str, Any] = {}
+        for uav_id in self.sims:
+            path = self.out / "logs" / f"sim-{uav_id}-stats.json"
+            try:
+                doc = json.loads(path.read_text())
+            except (OSError, ValueError):
+                continue
+            if isinstance(doc, dict) and isinstance(doc.get("vehicles"), dict):
+                merged = {k: v for k, v in doc.items() if k != "vehicles"}
+                vehicles.update(doc["vehicles"])
+        if merged:
+            self._sim_stats.write_text(json.dumps({**merged, "vehicles": vehicles},
+                                                  indent=1) + "\n")
+
+    async def close(self) -> None:
+        """Stop every child, close this process's session, stop the routers, delete the
+        namespaces and links, dismiss the reaper (idempotent)."""
+        try:
+            await self.stop_children(settle_s=0.0)
+        finally:
+            for handle in self._handles:
+                handle.close()
+            self._handles = []
+            if self.hub is not None:
+                self.hub.close()
+                self.hub = None
+            await asyncio.gather(*(c.stop(signal.SIGTERM) for c in self.routers.values()),
+                                 return_exceptions=True)
+            if not self._torn_down:
+                self._torn_down = True
+                errors = await asyncio.to_thread(self.net.delete)
+                for error in errors:
+                    self.log(f"tear-down: {error}")
+            await self._dismiss_reaper()
+
+    async def _dismiss_reaper(self) -> None:
+        reaper, self._reaper = self._reaper, None
+        if reaper is None or reaper.stdin is None:
+            return
+        with contextlib.suppress(ConnectionError):
+            reaper.stdin.write(b"done\n")
+            await reaper.stdin.drain()
+            reaper.stdin.close()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(reaper.wait(), 5.0)
+        if reaper.returncode is None:
+            reaper.kill()
+            await reaper.wait()
+
+
+def cpu_seconds(pid: int) -> float | None:
+    """User + system CPU seconds of a live process (and its reaped children), or None."""
+    import os
+
+    try:
+        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    except OSError:
+        return None
+    ticks = sum(int(x) for x in fields[11:15])
+    return ticks / os.sysconf("SC_CLK_TCK")
+
+
+__all__ = ["NetnsSwarm", "cpu_seconds"]
