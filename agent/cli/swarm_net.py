@@ -41,7 +41,7 @@ from pathlib import Path
 from typing import Any
 
 from agent.cli.swarm import Child, LocalSwarm, SwarmError, SwarmOptions
-from agent.cli.swarm_hosts import HostNetwork, NetnsError
+from agent.cli.swarm_hosts import NETNS_PREFIX, HostNetwork, NetnsError
 from agent.cli.swarm_net_config import (
     GROUND,
     MeshPlan,
@@ -57,7 +57,7 @@ from comms.certs import OPERATOR_CN, SwarmCerts
 from comms.session import SwarmSession
 from replay.sim.fleet import DEFAULT_BASE_PORT
 
-ROUTER_UP_TIMEOUT_S = 20.0
+ROUTER_UP_TIMEOUT_S = 30.0
 
 _REAPER = """
 import os, signal, subprocess, sys, time
@@ -131,6 +131,11 @@ class NetnsSwarm(LocalSwarm):
             raise SwarmError(f"could not build the host network: {exc}") from None
         self.timings["network_s"] = time.monotonic() - t0
         self._write_configs()
+        (self.out / "config" / "hosts.json").write_text(json.dumps(self.layout(), indent=1)
+                                                        + "\n")
+        self.log(f"hosts: {len(self.hosts)} network namespaces {NETNS_PREFIX}{self.net.tag}-*"
+                 f" on bridge {self.net.bridge} ({self.net.prefix}.0/24; this host "
+                 f"{self.net.bridge_address})")
         t1 = time.monotonic()
         for host in self.hosts:  # the ground first: the others connect to it
             await self.start_router(host, wait=False)
@@ -156,6 +161,15 @@ class NetnsSwarm(LocalSwarm):
             self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
         await self.start_leader()
         self.timings["start_s"] = time.monotonic() - t0
+
+    def layout(self) -> dict[str, Any]:
+        """The network of the run (OUT/config/hosts.json): tag, bridge, hosts."""
+        return {"tag": self.net.tag, "bridge": self.net.bridge,
+                "subnet": f"{self.net.prefix}.0/24", "monitor": self.net.bridge_address,
+                "hosts": {name: {"netns": h.netns, "address": h.address, "veth": h.outer,
+                                 "router": self.plan.endpoint(name),
+                                 "connects": self.plan.connects(name)}
+                          for name, h in self.net.hosts.items()}}
 
     def _announce(self, kind: str, name: str) -> None:
         """Tell the reaper about a namespace or link before it is made."""
