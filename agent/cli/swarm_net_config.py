@@ -38,7 +38,7 @@ ROUTER_PORT = 7447
 """Every host's router listens on this TCP port (its address and loopback)."""
 ROUTER_PREFIX = "router-"
 GROUND = "ground"
-MESH_LEASE_MS = 1000
+MESH_LEASE_MS = 3000
 """Lease of every mesh link and client session [ms]: a silent link is dropped after this."""
 
 _ROUTER_MESSAGES = ["put", "delete", "declare_subscriber", "query", "declare_queryable",
