@@ -109,7 +109,8 @@ class NetnsSwarm(LocalSwarm):
         self.routers: dict[str, Child] = {}
         self.sims: dict[str, Child] = {}
         self.timings: dict[str, float] = {}
-        """Set-up durations [s]: network, routers, start (all, until the leader started)."""
+        """Set-up durations [s]: network, the ground router up, every router up, start
+        (all, until every process runs and every router is up)."""
         self._router_starts: dict[str, int] = {}
         self._certs: SwarmCerts | None = None
         self._torn_down = False
@@ -139,8 +140,10 @@ class NetnsSwarm(LocalSwarm):
         t1 = time.monotonic()
         for host in self.hosts:  # the ground first: the others connect to it
             await self.start_router(host, wait=False)
-        await asyncio.gather(*(self.wait_router(h) for h in self.hosts))
-        self.timings["routers_s"] = time.monotonic() - t1
+        # only the ground's is waited for (this process connects to it); the others come
+        # up while the vehicles and agents start (a client waits for its router)
+        await self.wait_router(GROUND)
+        self.timings["ground_router_s"] = time.monotonic() - t1
         assert self._certs is not None
         self.hub = SwarmSession.open(
             client_settings(self._certs, OPERATOR_CN, endpoint(self.net[GROUND].address)),
@@ -160,6 +163,8 @@ class NetnsSwarm(LocalSwarm):
             config = self._write_agent_config(uav_id, self.base_port + i)
             self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
         await self.start_leader()
+        await asyncio.gather(*(self.wait_router(h) for h in self.hosts))
+        self.timings["routers_s"] = time.monotonic() - t1
         self.timings["start_s"] = time.monotonic() - t0
 
     def layout(self) -> dict[str, Any]:
