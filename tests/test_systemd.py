@@ -56,7 +56,7 @@ def test_units_pass_systemd_analyze_verify(tmp_path) -> None:
     staged = _stage(tmp_path)
     assert (REPO / ".venv" / "bin" / "skein").exists(), "ExecStart must exist for verify"
     units = [staged / "skein-agent@uav1.service", staged / "skein-leader.service",
-             staged / "zenohd.service"]
+             staged / "skein-router.service", staged / "zenohd.service"]
     result = subprocess.run([ANALYZE, "verify", "--man=no", *map(str, units)],
                             capture_output=True, text=True, timeout=60, check=False)
     ours = [line for line in (result.stdout + result.stderr).splitlines()
