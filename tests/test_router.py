@@ -31,6 +31,7 @@ from agent.cli.swarm_net_config import (
     write_json5,
     write_mesh_certs,
 )
+from comms.acl import swarm_access_control
 from comms.certs import SwarmCerts
 from comms.codec import encode
 from comms.config import free_local_port
@@ -58,6 +59,19 @@ def mesh(tmp_path_factory: pytest.TempPathFactory) -> tuple[SwarmCerts, MeshPlan
         write_json5(directory / f"router-{host}.json5",
                     router_settings(certs, plan, host, acl))
     return certs, plan, directory
+
+
+@pytest.fixture(scope="module")
+def mesh_without_router_subject(mesh: tuple[SwarmCerts, MeshPlan, Path]
+                                ) -> tuple[MeshPlan, Path]:
+    """The same two routers (other ports) on comms.acl's swarm rules alone."""
+    certs, plan, directory = mesh
+    other = MeshPlan(plan.hosts, plan.addresses,
+                     {"a": free_local_port(), "b": free_local_port()})
+    for host in other.hosts:
+        write_json5(directory / f"plain-router-{host}.json5",
+                    router_settings(certs, other, host, swarm_access_control(SWARM, UAVS)))
+    return other, directory
 
 
 @contextmanager
@@ -181,6 +195,47 @@ def test_uav_to_uav_through_two_routers_under_the_acl(
                                                 uav2.keys.uav_plan("uav1")}
             finally:
                 for session in (uav1, uav2, uav1_at_b):
+                    session.close()
+
+        run(body, timeout_s=40.0)
+
+
+def connections_to(port: int) -> int:
+    """Established TCP connections to a local port (`ss`, iproute2)."""
+    done = subprocess.run(["ss", "-tnH", "state", "established", f"( sport = :{port} )"],
+                          capture_output=True, text=True, check=True)
+    return len(done.stdout.splitlines())
+
+
+def test_without_the_routers_subject_nothing_crosses_between_routers(
+        mesh: tuple[SwarmCerts, MeshPlan, Path],
+        mesh_without_router_subject: tuple[MeshPlan, Path]) -> None:
+    """Why the mesh's ACL has a subject for the routers' certificates: zenoh's access
+    control applies to router-to-router links too, and by default it denies."""
+    certs = mesh[0]
+    plan, directory = mesh_without_router_subject
+    with router_process(directory / "plain-router-a.json5"), \
+            router_process(directory / "plain-router-b.json5"):
+
+        async def body() -> None:
+            uav1 = client(certs, plan, "a", "uav1")
+            uav2 = client(certs, plan, "b", "uav2")
+            uav2_at_a = client(certs, plan, "a", "uav2")
+            try:
+                got: list[Received] = []
+                uav2.subscribe(uav2.keys.all_uavs(KeyKind.UAV_STATE), got.append)
+                on_a: list[Received] = []
+                uav2_at_a.subscribe(uav2.keys.all_uavs(KeyKind.UAV_STATE), on_a.append)
+                await _until(lambda: on_a, lambda: uav1.publish(holding("uav1",
+                                                                        time.time_ns())))
+                for _ in range(20):  # the same router passes it on: the other does not
+                    uav1.publish(holding("uav1", time.time_ns()))
+                    await asyncio.sleep(0.1)
+                assert len(on_a) > 10 and got == []
+                # and not for want of a link: router b is connected to a (with the 2 clients)
+                assert connections_to(plan.port("a")) >= 3
+            finally:
+                for session in (uav1, uav2, uav2_at_a):
                     session.close()
 
         run(body, timeout_s=40.0)
