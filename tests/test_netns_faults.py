@@ -34,7 +34,7 @@ from replay.reader import read_messages
 from tests.test_netns_swarm import PAPER, assert_torn_down, needs_netns
 from tests.test_swarm import longest_route_after_a_visit
 
-pytestmark = [pytest.mark.integration, needs_netns]
+pytestmark = [pytest.mark.integration, pytest.mark.slow, needs_netns]
 T = TypeVar("T")
 GRACE_S = 25.0
 """The leader's link grace in these tests: longer than any cut they make."""

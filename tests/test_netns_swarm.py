@@ -57,7 +57,15 @@ def test_netns_refuses_without_root_in_one_line(monkeypatch: pytest.MonkeyPatch,
     assert err.count("\n") == 1 and "needs root" in err
 
 
+def test_sim_only_runs_the_named_vehicles_and_refuses_an_unknown_one(
+        capsys: pytest.CaptureFixture[str]) -> None:
+    assert main(["sim", str(PAPER), "--only", "uav9"]) == 2
+    err = capsys.readouterr().err
+    assert err.count("\n") == 1 and "--only" in err and "uav9" in err
+
+
 @needs_netns
+@pytest.mark.slow
 def test_paper_mission_flies_across_namespaces(tmp_path: Path) -> None:
     out = tmp_path / "paper"
     t0 = time.monotonic()
@@ -88,6 +96,8 @@ def test_paper_mission_flies_across_namespaces(tmp_path: Path) -> None:
         assert hosts[uav]["address"] in {str(a) for a in sans.get_values_for_type(
             x509.IPAddress)}
         assert " up (" in (out / "logs" / f"router-{uav}.log").read_text()
+        stats = json.loads((out / "logs" / f"sim-{uav}-stats.json").read_text())
+        assert list(stats["vehicles"]) == [uav]  # skein sim --only: its vehicle alone
     assert_torn_down(out, timeout_s=2.0)
     print(f"\nnetns paper mission: {wall:.1f} s wall, mission {summary['mission_time_s']:.1f} s")
 
@@ -117,6 +127,7 @@ def started_until_assigned(out: Path) -> Iterator[subprocess.Popen[str]]:
 
 
 @needs_netns
+@pytest.mark.slow
 @pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGKILL], ids=["sigint", "sigkill"])
 def test_an_interrupted_launcher_leaves_no_namespace_link_or_process(
         tmp_path: Path, sig: signal.Signals) -> None:
