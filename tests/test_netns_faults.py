@@ -129,6 +129,12 @@ def min_separation(tracks: dict[str, list[tuple[int, tuple[float, ...]]]],
 
 
 def test_the_ground_router_killed_and_restarted_the_mission_completes(tmp_path: Path) -> None:
+    """Killed (SIGKILL) after the first visit, restarted 3 s later: the routers of the
+    UAVs, the leader and the launcher reconnect and the mission completes, each waypoint
+    credited once. The leader loses every liveliness token with its router: inside its
+    link grace (`--link-grace`) it keeps the fleet; a leader without one drops the
+    fleet and gives every waypoint left to the first UAV back (the mission still
+    completes, slowly: up to ~3 min under load)."""
     out = tmp_path / "out"
 
     async def body() -> None:
@@ -142,7 +148,7 @@ def test_the_ground_router_killed_and_restarted_the_mission_completes(tmp_path: 
             visited_before = len(swarm.monitor.visited)
             await asyncio.sleep(3.0)
             await swarm.start_router("ground")
-            code = await swarm.wait_leader(120)
+            code = await swarm.wait_leader(200)
             assert swarm.routers["ground"].running  # the restarted one, to the end
             await swarm.finish(offline=False, plot=False, leader_exit=code)
             summary = swarm.leader_summary()
@@ -154,7 +160,7 @@ def test_the_ground_router_killed_and_restarted_the_mission_completes(tmp_path: 
             print(f"\nground router restart: {len(summary['epochs'])} epochs "
                   f"({[e['reason'] for e in summary['epochs']]})")
 
-    run(body)
+    run(body, timeout_s=280.0)
     assert_torn_down(out, timeout_s=2.0)
 
 

@@ -3,7 +3,7 @@ its own `skein router`, the routers a mesh on mTLS. The paper mission flies to c
 this way; the run's network (namespaces, veths, bridge) and every process are gone after
 it, and after the launcher is interrupted (SIGINT) or killed (SIGKILL: the reaper).
 Needs root (skipped otherwise, with the reason). ~30 s for the mission, ~15 s per
-interruption on 2 cores."""
+interruption (two UAVs) on 2 idle cores; two to three times that under load."""
 
 from __future__ import annotations
 
@@ -102,10 +102,24 @@ def test_paper_mission_flies_across_namespaces(tmp_path: Path) -> None:
     print(f"\nnetns paper mission: {wall:.1f} s wall, mission {summary['mission_time_s']:.1f} s")
 
 
+def two_uavs(directory: Path) -> Path:
+    """Two UAVs, four waypoints: a small swarm to interrupt (3 hosts)."""
+    path = directory / "two.yaml"
+    path.write_text(yaml.safe_dump({
+        "name": "two", "dimensions": 2,
+        "vehicles": [{"id": u, "start": [0, 30 * i], "v_max": 5.0, "a_max": 2.5}
+                     for i, u in enumerate(("uav1", "uav2"))],
+        "waypoints": [{"id": f"w{i}{k}", "position": [60 * k, 30 * i]}
+                      for i in range(2) for k in (1, 2)],
+    }))
+    return path
+
+
 @contextmanager
 def started_until_assigned(out: Path) -> Iterator[subprocess.Popen[str]]:
-    proc = subprocess.Popen(command(PAPER, out, "--time-scale", "2", "--swarm", "stop",
-                                    "--no-record"),
+    out.mkdir(parents=True)
+    proc = subprocess.Popen(command(two_uavs(out.parent), out, "--time-scale", "2",
+                                    "--swarm", "stop", "--no-record"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
     assert proc.stdout is not None
@@ -135,7 +149,7 @@ def test_an_interrupted_launcher_leaves_no_namespace_link_or_process(
     with started_until_assigned(out) as proc:
         assert processes_mentioning(str(out))
         tag = json.loads((out / "config" / "hosts.json").read_text())["tag"]
-        assert len(leftovers(tag)) >= 5 + 5 + 1  # namespaces, veths, the bridge
+        assert len(leftovers(tag)) >= 3 + 3 + 1  # namespaces, veths, the bridge
         proc.send_signal(sig)
         proc.communicate(timeout=60)
         assert proc.returncode == (130 if sig == signal.SIGINT else -signal.SIGKILL)
