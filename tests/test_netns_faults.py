@@ -9,7 +9,8 @@ does not take a UAV's waypoints away for a silence shorter than its link grace; 
 heal every waypoint is visited and credited once, or, if a partition made the leader and
 a UAV fly the same waypoint, the duplicates are counted and reported.
 
-~35 s (router restart), ~40 s (link cut), ~45 s (partition) on 2 cores.
+Durations on 2 shared cores (load average 11-17): ~60 s (link cut), ~100 s (partition),
+~80 s (router restart with a leader that has a link grace; ~190 s without one).
 """
 
 from __future__ import annotations
