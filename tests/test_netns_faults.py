@@ -10,7 +10,8 @@ heal every waypoint is visited and credited once, or, if a partition made the le
 a UAV fly the same waypoint, the duplicates are counted and reported.
 
 Durations on 2 shared cores (load average 11-17): ~60 s (link cut), ~100 s (partition),
-~80 s (router restart with a leader that has a link grace; ~190 s without one).
+80-190 s (router restart, with today's leader: without a link grace it drops the fleet
+and the first UAV back flies every waypoint left).
 """
 
 from __future__ import annotations
