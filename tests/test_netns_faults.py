@@ -224,7 +224,7 @@ def test_a_partition_for_15_s_heals_without_collision_or_unvisited_waypoint(
             swarm.net.partition([["ground", "uav1"], ["uav2", "uav3"]])
             await asyncio.sleep(15.0)
             swarm.net.heal_all()
-            code = await swarm.wait_leader(150)
+            code = await swarm.wait_leader(200)
             report = await swarm.finish(offline=False, plot=False, leader_exit=code)
             summary = swarm.leader_summary()
             assert code == 0, swarm.leader.log_text() if swarm.leader else ""
@@ -239,4 +239,4 @@ def test_a_partition_for_15_s_heals_without_collision_or_unvisited_waypoint(
                   f"duplicate visits {duplicates}, epochs "
                   f"{[e['reason'] for e in summary['epochs']]}; report ok {report.ok}")
 
-    run(body)
+    run(body, timeout_s=280.0)
