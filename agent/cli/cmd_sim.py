@@ -55,6 +55,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="also a ground-station MAVLink link per UAV, as PX4's second "
                         "instance: UAV i sends to udp 127.0.0.1:PORT+i, where the ground "
                         "station listens (replay.sim.gcs); default: none")
+    p.add_argument("--only", action="append", default=[], metavar="UAV",
+                   help="run only this UAV's vehicle (repeatable; default: every UAV), on "
+                        "the same port as in the whole fleet: one vehicle per host")
 
 
 def parse_home(text: str, flag: str = "--home") -> tuple[str, GeoPoint]:
@@ -115,6 +118,9 @@ def run(args: argparse.Namespace) -> int:
     except SimSpecError as exc:
         flag = "--home" if args.home else "--origin" if args.origin else "--no-global-origin"
         raise ScenarioError(flag, str(exc)) from None
+    unknown = sorted(set(args.only) - {s.uav_id for s in built})
+    if unknown:
+        raise ScenarioError("--only", f"no UAV {unknown[0]!r} in the scenario")
     uav_ids = {s.uav_id for s in built}
     batteries = dict(parse_battery(b, uav_ids) for b in args.battery)
     events = () if args.operator_events is None else load_operator_events(
@@ -132,7 +138,7 @@ def run(args: argparse.Namespace) -> int:
     specs = [replace(s, commanders=tuple(args.commanders),
                      battery=batteries.get(s.uav_id, 1.0),
                      gcs_port=None if gcs is None else gcs + i)
-             for i, s in enumerate(built)]
+             for i, s in enumerate(built) if not args.only or s.uav_id in args.only]
     for spec in specs:
         extra = f", ground station udp 127.0.0.1:{spec.gcs_port}" if spec.gcs_port else ""
         print(f"{spec.uav_id}: MAVSDK {spec.mavsdk_url}{extra}", flush=True)

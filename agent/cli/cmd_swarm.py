@@ -5,8 +5,14 @@ from __future__ import annotations
 import argparse
 import sys
 from pathlib import Path
+from typing import TYPE_CHECKING
 
 from agent.cli.monitor_display import Display
+
+if TYPE_CHECKING:
+    from collections.abc import Callable
+
+    from agent.cli.swarm import LocalSwarm, SwarmOptions
 
 HELP = ("fly the whole swarm on this machine: the leader, one agent and one simulated vehicle "
         "per UAV as separate processes, over zenoh and MAVLink on loopback")
@@ -35,6 +41,11 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="give up if the mission is not complete after S seconds (default 600)")
     p.add_argument("--fleet-timeout", type=float, default=60.0, metavar="S",
                    help="the leader waits at most S seconds for every agent (default 60)")
+    p.add_argument("--hosts", choices=("local", "netns"), default="local",
+                   help="local: every process on this host, this process the zenoh hub "
+                        "(default); netns: each UAV and the ground station a network "
+                        "namespace with its own zenoh router (root only; "
+                        "agent.cli.swarm_net)")
     p.add_argument("--insecure", action="store_true",
                    help="plain TCP without authentication or access control (default: mTLS "
                         "and the swarm's access control, on certificates made for the run)")
@@ -93,6 +104,15 @@ def run(args: argparse.Namespace) -> int:
     out_dir = args.out if args.out is not None else Path("out") / f"swarm-{args.scenario.stem}"
     if not args.timeout > 0:
         raise ScenarioError("--timeout", f"must be > 0, got {args.timeout:g}")
+    if args.hosts == "netns":
+        from agent.cli.swarm_hosts import netns_problem
+
+        problem = netns_problem()
+        if problem is not None:
+            print(f"error: --hosts netns {problem}", file=sys.stderr)
+            return 2
+        if args.insecure:
+            raise ScenarioError("--hosts netns", "runs on mTLS only (no --insecure)")
     try:
         options = SwarmOptions(
             scenario=args.scenario, out_dir=out_dir, time_scale=args.time_scale,
@@ -122,7 +142,8 @@ def run(args: argparse.Namespace) -> int:
                 task.cancel()
 
         loop.add_signal_handler(signal.SIGTERM, on_sigterm)
-        swarm = LocalSwarm(options, log=say)
+        swarm = LocalSwarm(options, log=say) if args.hosts == "local" else \
+            _netns_swarm(options, say)
         display = Display(sys.stdout, options.time_scale)
         say(f"swarm {options.swarm}: {len(swarm.uav_ids)} UAVs, "
             f"{len(swarm.scenario.waypoints)} waypoints, time scale {options.time_scale:g}, "
@@ -174,3 +195,9 @@ def run(args: argparse.Namespace) -> int:
             say("terminated: every child stopped")
             return EXIT_TERMINATED
         raise
+
+
+def _netns_swarm(options: SwarmOptions, log: Callable[[str], None]) -> LocalSwarm:
+    from agent.cli.swarm_net import NetnsSwarm
+
+    return NetnsSwarm(options, log=log)
