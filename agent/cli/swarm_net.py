@@ -160,12 +160,15 @@ class NetnsSwarm(LocalSwarm):
                 "--stats", str(stats / f"sim-{uav_id}-stats.json"), *self.options.sim_args])
         self.sim = self.sims[self.uav_ids[0]]
         for i, uav_id in enumerate(self.uav_ids):
-            config = self._write_agent_config(uav_id, self.base_port + i)
-            self.agents[uav_id] = await self._spawn(uav_id, ["agent", "--config", str(config)])
+            self._write_agent_config(uav_id, self.base_port + i)
+            await self.start_agent(uav_id)
         await self.start_leader()
         await asyncio.gather(*(self.wait_router(h) for h in self.hosts))
         self.timings["routers_s"] = time.monotonic() - t1
         self.timings["start_s"] = time.monotonic() - t0
+        # the scripted operator (go once the fleet is ready, ...): `skein ctl` on the
+        # ground, on the operator's certificate
+        self._operator_task = asyncio.create_task(self._operate())
 
     def layout(self) -> dict[str, Any]:
         """The network of the run (OUT/config/hosts.json): tag, bridge, hosts."""
@@ -205,7 +208,10 @@ class NetnsSwarm(LocalSwarm):
                 return child[len(prefix):]
         if child in self.uav_ids:
             return child
-        return GROUND  # the leader(s)
+        base, _, n = child.rpartition("-")
+        if n.isdigit() and base in self.uav_ids:  # an agent started again ("uav1-2")
+            return base
+        return GROUND  # the leader(s), the operator's `skein ctl`
 
     async def _spawn(self, name: str, args: Sequence[str]) -> Child:
         host = self.net[self.host_of(name)]
@@ -271,8 +277,7 @@ class NetnsSwarm(LocalSwarm):
                                  f"{sim.returncode}); see {sim.log_path}")
 
     def _children(self) -> list[Child]:
-        return [*self.agents.values(), *self.leaders, *self.sims.values(),
-                *self.routers.values()]
+        return [*super()._children(), *self.sims.values(), *self.routers.values()]
 
     # --- the end --------------------------------------------------------------------
 
