@@ -5,9 +5,8 @@ mTLS and the swarm's access control; agent.cli.swarm.LocalSwarm).
 - the scripted operator (go at the start, pause, resume, abort): every command accepted
   by the leader and relayed as flight orders (seen on the swarm's keys), the leader
   exits with its abort code, its journal holds the commands;
-- the leader killed (SIGKILL) mid-mission after an agent reported an obstacle, started
-  again on its journal: it resumes (the obstacle still known though agents report each
-  only once), and every waypoint is visited exactly once;
+- (the leader killed mid-mission and resumed from its journal: tests/test_operator_swarm.py,
+  with an agent killed too, in either order);
 - a UAV with a weak battery (`skein sim --battery`) is sent home at its reserve and its
   waypoints are flown by the others.
 """
@@ -16,10 +15,8 @@ from __future__ import annotations
 
 import asyncio
 import json
-import signal
 import subprocess
 import sys
-import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
@@ -94,42 +91,6 @@ def test_the_scripted_operator_goes_pauses_resumes_and_aborts(tmp_path: Path) ->
             assert [r["action"] for r in summary["operator"]] == \
                 [r.action for r in swarm.operator_log]
             assert summary["complete"] is False
-
-    run(body)
-
-
-def test_the_leader_killed_mid_mission_resumes_from_its_journal(tmp_path: Path) -> None:
-    options = SwarmOptions(scenario=lines_with_a_wall(tmp_path), out_dir=tmp_path / "out",
-                           time_scale=2.0, swarm="jr", record=False)
-
-    async def body() -> None:
-        async with LocalSwarm(options, log=lambda _: None) as swarm:
-            first = swarm.leader
-            assert first is not None
-            await swarm.wait_for(lambda _: "obstacle wall reported" in first.log_text(), 90,
-                                 "the wall's report")
-            await swarm.wait_for(lambda m: len(m.visited) >= 1, 60, "a first visit")
-            swarm.kill_leader(signal.SIGKILL)
-            assert await first.wait(10) == -signal.SIGKILL
-            epoch_before = swarm.monitor.epoch
-            t0 = time.monotonic()
-            second = await swarm.start_leader()
-            await swarm.wait_for(lambda m: m.epoch > epoch_before, 60, "the resumed epoch")
-            print(f"restart to the resumed leader's first epoch: {time.monotonic() - t0:.1f} s")
-            code = await swarm.wait_leader(120)
-            await swarm.finish(offline=False, plot=False, leader_exit=code)
-            text = second.log_text()
-            assert code == 0, text
-            assert "resumed from the journal" in text and "1 obstacles" in text, text
-            assert swarm.monitor.complete and swarm.monitor.repeated_visits == {}, \
-                swarm.monitor.visits
-            summary = swarm.leader_summary()
-            assert summary is not None and summary["duplicate_visits"] == []
-            assert summary["obstacle_map_version"] >= 1, "the wall is still known"
-            assert summary["final_epoch"] > epoch_before
-            events = [json.loads(x) for x in swarm.journal_path.read_text().splitlines()]
-            assert [e["event"] for e in events].count("start") == 1
-            assert sum(1 for e in events if e["event"] == "obstacle") == 1
 
     run(body)
 

@@ -144,8 +144,11 @@ def test_the_leader_and_an_agent_killed_mid_mission_in_either_order(
 
             async def restart_leader() -> None:
                 epoch = m.epoch
+                killed = swarm.leader
+                assert killed is not None
                 swarm.kill_leader(signal.SIGKILL)
                 t0 = time.monotonic()
+                assert await killed.wait(10) == -signal.SIGKILL
                 await swarm.start_leader()
                 await swarm.wait_for(lambda m: m.epoch > epoch, 60, "the resumed epoch")
                 timings["leader restart to its first epoch"] = time.monotonic() - t0
