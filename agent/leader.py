@@ -89,6 +89,7 @@ from agent.trust import (
     check_epoch,
     check_obstacle,
     check_stamp,
+    gap_reaches,
     gossip_corroborated,
     next_epoch,
     rebuild_epoch,
@@ -119,6 +120,11 @@ from planner.scenario import OnAbort, Scenario
 DEFAULT_LEADER_ID = "leader"
 TRAIL_STATES = 32
 """States kept per UAV to check its visits against (3 s at 10 Hz)."""
+TRAIL_GAP_S = 1.0
+"""A silence longer than this [s, leader's clock] between two states of a UAV (they come
+at 5 Hz or more) is a gap in its trail: a visit in it is judged by reach (`gap_reaches`)."""
+TRAIL_GAPS = 8
+"""Gaps kept per UAV."""
 PENDING_VISIT_S = 2.0
 """How long a visit report waits for a state of its UAV newer than it."""
 MAX_PENDING = 16
@@ -284,6 +290,10 @@ class UavView:
     """Positions of its latest states, oldest first: where its own states put it."""
     pending: list[tuple[WaypointVisited, float]] = field(default_factory=list)
     """Visit reports waiting for a state newer than them (with the leader's clock)."""
+    gaps: deque[tuple[tuple[float, ...], tuple[float, ...], float]] = field(
+        default_factory=lambda: deque(maxlen=TRAIL_GAPS))
+    """Silences in its states (a link cut, a router restart, a partition): the position
+    before, the position after, and the leader's seconds between them."""
 
 
 @dataclass(frozen=True)
@@ -411,9 +421,12 @@ class LeaderCore:
             self.rejections.count(Rejection.VISIT_FAR, f"state of {state.uav_id}: "
                                   f"{len(state.position_enu_m)}D position")
             return
+        position = tuple(state.position_enu_m)
+        if view.state_at is not None and view.trail and now - view.state_at > TRAIL_GAP_S:
+            view.gaps.append((view.trail[-1], position, now - view.state_at))
         view.state = state
         view.state_at = now
-        view.trail.append(tuple(state.position_enu_m))
+        view.trail.append(position)
         if state.mode in FAULT_MODES:
             if view.fault_since is None:
                 view.fault_since = now
@@ -702,9 +715,16 @@ class LeaderCore:
         return waypoint_id in routes.get(uav_id, ())
 
     def _near(self, view: UavView, waypoint_id: str) -> bool:
+        """The UAV's states pass near the waypoint, or it could have flown by it in a
+        silence of its states (a visit made while the leader did not hear it)."""
         radius = visit_radius_m(self.scenario.planning.step.waypoint_tolerance, self.scenario.dim,
                                 self.settings.trust)
-        return trail_comes_near(tuple(view.trail), self._positions[waypoint_id], radius)
+        point = self._positions[waypoint_id]
+        if trail_comes_near(tuple(view.trail), point, radius):
+            return True
+        v_max = self.scenario.vehicles[self.scenario.vehicle_index(view.uav_id)].v_max
+        return any(gap_reaches(before, after, dt_s, point, v_max, radius)
+                   for before, after, dt_s in view.gaps)
 
     def _refuse_visit(self, reason: Rejection, waypoint_id: str, uav_id: str,
                       detail: str) -> None:

@@ -230,6 +230,20 @@ def trail_comes_near(trail: Sequence[Sequence[float]], point: Sequence[float],
     return False
 
 
+def gap_reaches(before: Sequence[float], after: Sequence[float], dt_s: float,
+                point: Sequence[float], v_max: float, radius_m: float) -> bool:
+    """Whether a UAV silent for `dt_s` (no state heard between a state at `before` and the
+    next at `after`) could have passed within `radius_m` of `point` meanwhile: the way
+    before → point → after, less the radius at the point, within `v_max` × `dt_s`. A
+    visit made while the link was down is credited; one no vehicle could have flown is
+    not (the silence bounds the lie)."""
+    b, a, p = (np.asarray(x, dtype=np.float64) for x in (before, after, point))
+    if not (b.shape == a.shape == p.shape) or not (dt_s > 0 and math.isfinite(dt_s)):
+        return False
+    way = float(np.linalg.norm(p - b)) + float(np.linalg.norm(a - p)) - 2.0 * radius_m
+    return way <= v_max * dt_s
+
+
 def visit_radius_m(tolerance_m: float, dim: int, limits: TrustLimits = DEFAULT_LIMITS) -> float:
     """How near (Euclidean) a visitor's states must pass: the ∞-norm tolerance's ball
     (× √dim) plus the slack."""
@@ -403,6 +417,7 @@ __all__ = [
     "check_obstacle",
     "check_obstacle_bounds",
     "check_stamp",
+    "gap_reaches",
     "gossip_corroborated",
     "guarded",
     "make_prescreen",

@@ -820,3 +820,41 @@ def test_leader_command_line_sets_the_failsafe_grace_and_rejects_a_bad_one() -> 
     assert settings_from_args(p.parse_args(["x.yaml"])).failsafe_grace_s == 3.0
     with pytest.raises(ScenarioError, match="failsafe_grace_s"):
         settings_from_args(p.parse_args(["x.yaml", "--failsafe-grace", "-1"]))
+
+
+# --- visits made while the leader did not hear the UAV ---------------------------------
+
+
+def test_a_visit_made_in_a_silence_of_its_states_is_credited_if_it_could_be_flown() -> None:
+    """A link cut or a router restart: the UAV's states stop, it flies on and visits a
+    waypoint, its states come back listing it. The leader never saw a state near it, but
+    the way from the last state before the silence by the waypoint to the first after it
+    fits in the silence at v_max: credited. A claim no vehicle could have flown is not."""
+    d, out = started()
+    routes = routes_of(out.assignments)
+    u = next(u for u, r in routes.items() if len(r) >= 2)
+    first, second = routes[u][0], routes[u][1]
+    fly_route(d, u, [first], 1)  # its states at its first waypoint
+    d.now += 12.0  # 12 s silent: 60 m at 5 m/s
+    after = tuple(float(x) + 1.0 for x in POS[second])
+    d.core.on_state(state(u, epoch=1, mode=AgentMode.FLYING, position=after,
+                          visited=[first, second]), d.now)
+    assert d.core.visits[second].uav_id == u
+    # the same claim after a silence too short to have flown it is refused
+    d2, _ = started()
+    fly_route(d2, u, [first], 1)
+    d2.now += 1.5
+    d2.core.on_state(state(u, epoch=1, mode=AgentMode.FLYING, position=START[u],
+                           visited=[first, second]), d2.now)
+    assert second not in d2.core.visits
+    assert d2.core.rejections.by_reason().get("visit_far", 0) == 1
+
+
+def test_gap_reaches_bounds_the_way_by_the_silence() -> None:
+    from agent.trust import gap_reaches
+
+    assert gap_reaches((0.0, 0.0), (0.0, 0.0), 8.0, (20.0, 0.0), 5.0, 0.0)  # 40 m in 8 s
+    assert not gap_reaches((0.0, 0.0), (0.0, 0.0), 7.0, (20.0, 0.0), 5.0, 0.0)
+    assert gap_reaches((0.0, 0.0), (0.0, 0.0), 7.0, (20.0, 0.0), 5.0, 3.0)  # within radius
+    assert not gap_reaches((0.0, 0.0), (0.0, 0.0, 0.0), 9.0, (1.0, 0.0), 5.0, 0.0)
+    assert not gap_reaches((0.0, 0.0), (0.0, 0.0), float("nan"), (1.0, 0.0), 5.0, 0.0)
