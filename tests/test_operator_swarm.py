@@ -2,10 +2,10 @@
 real processes (`skein sim`, `skein agent` per UAV, `skein leader`, `skein ctl` on the
 operator's certificate, over mTLS and the swarm's access control; agent.cli.swarm).
 
-- a pilot's mode change from the ground station (the simulator's second MAVLink link, a
-  COMMAND_LONG DO_SET_MODE from system 255) is a hand-over: the agent stops and reports
-  `operator`, never re-enters offboard by itself, and the leader reassigns the UAV's
-  remaining waypoints; `skein ctl release` hands it back; every waypoint once;
+- a pilot's mode change from the ground station (`skein gcs`: the simulator's second
+  MAVLink link, a COMMAND_LONG DO_SET_MODE from system 255) is a hand-over: the agent
+  stops and reports `operator`, never re-enters offboard by itself, and the leader
+  reassigns the UAV's remaining waypoints; `skein ctl release` hands it back; every waypoint once;
 - the leader and one agent each killed (SIGKILL) mid-mission and started again, in both
   orders: the leader resumes from its journal (the obstacle an agent reported once still
   known), the restarted agent takes its vehicle back from PX4's hold without re-flying a
@@ -18,6 +18,7 @@ from __future__ import annotations
 
 import asyncio
 import signal
+import sys
 import time
 from collections.abc import Awaitable, Callable
 from pathlib import Path
@@ -29,9 +30,6 @@ import yaml
 from agent.cli.swarm import LocalSwarm, SwarmOptions, free_udp_ports
 from agent.cli.swarm_monitor import SwarmMonitor
 from comms.messages import AgentMode, Command
-from replay.sim.autopilot import CommandResult
-from replay.sim.gcs import GroundStation
-from replay.sim.operator import OperatorMode
 from tests.test_leader_swarm import lines_with_a_wall
 
 pytestmark = pytest.mark.integration
@@ -84,9 +82,12 @@ def test_a_pilots_mode_change_is_a_hand_over_and_release_hands_back(tmp_path: Pa
             epoch_before = m.epoch
             assert flies(m, epoch_before, "b")
             t0 = time.monotonic()
-            with GroundStation(gcs_base + 1) as gcs:  # b is the scenario's second vehicle
-                result = await asyncio.to_thread(gcs.set_mode, OperatorMode.HOLD)
-            assert result is CommandResult.ACCEPTED
+            # the pilot's switch: `skein gcs` on b's ground-station link (b is the second)
+            pilot = await asyncio.create_subprocess_exec(
+                sys.executable, "-m", "agent.cli", "gcs", str(gcs_base + 1), "hold",
+                stdout=asyncio.subprocess.PIPE, stderr=asyncio.subprocess.STDOUT)
+            said, _ = await asyncio.wait_for(pilot.communicate(), 30)
+            assert pilot.returncode == 0 and said.decode().strip() == "hold: accepted", said
             await swarm.wait_for(lambda m: mode_of(m, "b") is AgentMode.OPERATOR, 20,
                                  "b reported operator")
             t_operator = time.monotonic()

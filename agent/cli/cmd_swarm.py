@@ -53,6 +53,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
     p.add_argument("--no-offline", action="store_true",
                    help="skip the offline plan of the same assignment in the summary")
     p.add_argument("--no-plot", action="store_true", help="do not draw the flown tracks")
+    p.add_argument("--gcs-base-port", type=int, default=None, metavar="P",
+                   help="give every simulated vehicle a ground-station link, UAV i on udp "
+                        "127.0.0.1:P+i (`skein gcs P+i hold`: a pilot's mode change)")
     p.add_argument("--shared-origin", action="store_true",
                    help="the simulated vehicles share the scenario's EKF origin (skein sim "
                         "--shared-origin); default: each at its own home, as PX4's")
@@ -120,6 +123,8 @@ def run(args: argparse.Namespace) -> int:
             record=not args.no_record, secure=not args.insecure, go=not args.no_go,
             pause_at_s=args.pause_at, resume_at_s=args.resume_at, abort_at_s=args.abort_at,
             sim_args=(*(["--shared-origin"] if args.shared_origin else []),
+                      *(["--gcs-base-port", str(args.gcs_base_port)]
+                        if args.gcs_base_port is not None else []),
                       *(x for h in args.home for x in ("--home", h)),
                       *(x for o in args.origin for x in ("--origin", o))))
     except SwarmError as exc:

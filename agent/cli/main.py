@@ -21,6 +21,7 @@ COMMANDS: dict[str, str] = {
     "assign": "agent.cli.cmd_assign",
     "certs": "agent.cli.cmd_certs",
     "ctl": "agent.cli.cmd_ctl",
+    "gcs": "agent.cli.cmd_gcs",
     "leader": "agent.cli.cmd_leader",
     "plan": "agent.cli.cmd_plan",
     "sim": "agent.cli.cmd_sim",
