@@ -80,15 +80,23 @@ DEFAULT_SWARM = "local"
 STOP_TIMEOUT_S = 8.0
 """How long each stop signal (SIGINT, then SIGTERM) is given before the next."""
 
-_REAPER = """
-import os, signal, sys, time
-groups = set()
+# The reaper: a process of its own that outlives a killed launcher. It reads "add PGID" /
+# "del PGID" (process groups), "ns NAME" and "link NAME" (network namespaces and links of
+# a namespace swarm) and "done"; if its input closes without "done", it kills every group
+# still registered, then every process left in the namespaces, and deletes them.
+REAPER = """
+import os, signal, subprocess, sys, time
+groups, spaces, links = set(), [], []
 for line in sys.stdin:
     word = line.split()
     if len(word) == 2 and word[0] == "add":
         groups.add(int(word[1]))
     elif len(word) == 2 and word[0] == "del":
         groups.discard(int(word[1]))
+    elif len(word) == 2 and word[0] == "ns":
+        spaces.append(word[1])
+    elif len(word) == 2 and word[0] == "link":
+        links.append(word[1])
     elif word == ["done"]:
         sys.exit(0)
 for sig in (signal.SIGTERM, signal.SIGKILL):
@@ -99,6 +107,17 @@ for sig in (signal.SIGTERM, signal.SIGKILL):
             pass
     if groups and sig == signal.SIGTERM:
         time.sleep(2.0)
+for ns in spaces:
+    pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
+    for pid in pids.stdout.split():
+        try:
+            os.kill(int(pid), signal.SIGKILL)
+        except (ProcessLookupError, ValueError):
+            pass
+for ns in reversed(spaces):
+    subprocess.run(["ip", "netns", "del", ns], capture_output=True)
+for link in reversed(links):
+    subprocess.run(["ip", "link", "del", link], capture_output=True)
 """
 
 
@@ -350,7 +369,7 @@ class LocalSwarm:
         self.hub = SwarmSession.open(self._hub_settings(), self.options.swarm)
         self._watch(self.hub, loop)
         self._reaper = await asyncio.create_subprocess_exec(
-            self.options.python, "-c", _REAPER, stdin=asyncio.subprocess.PIPE,
+            self.options.python, "-c", REAPER, stdin=asyncio.subprocess.PIPE,
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
             process_group=0)
         self.started_at = time.monotonic()

@@ -40,7 +40,7 @@ from collections.abc import Callable, Sequence
 from pathlib import Path
 from typing import Any
 
-from agent.cli.swarm import Child, LocalSwarm, SwarmError, SwarmOptions
+from agent.cli.swarm import REAPER, Child, LocalSwarm, SwarmError, SwarmOptions
 from agent.cli.swarm_hosts import NETNS_PREFIX, HostNetwork, NetnsError
 from agent.cli.swarm_net_config import (
     GROUND,
@@ -59,41 +59,6 @@ from replay.sim.fleet import DEFAULT_BASE_PORT
 
 ROUTER_UP_TIMEOUT_S = 30.0
 
-_REAPER = """
-import os, signal, subprocess, sys, time
-groups, spaces, links = set(), [], []
-for line in sys.stdin:
-    word = line.split()
-    if len(word) == 2 and word[0] == "add":
-        groups.add(int(word[1]))
-    elif len(word) == 2 and word[0] == "del":
-        groups.discard(int(word[1]))
-    elif len(word) == 2 and word[0] == "ns":
-        spaces.append(word[1])
-    elif len(word) == 2 and word[0] == "link":
-        links.append(word[1])
-    elif word == ["done"]:
-        sys.exit(0)
-for sig in (signal.SIGTERM, signal.SIGKILL):
-    for g in groups:
-        try:
-            os.killpg(g, sig)
-        except (ProcessLookupError, PermissionError):
-            pass
-    if groups and sig == signal.SIGTERM:
-        time.sleep(2.0)
-for ns in spaces:
-    pids = subprocess.run(["ip", "netns", "pids", ns], capture_output=True, text=True)
-    for pid in pids.stdout.split():
-        try:
-            os.kill(int(pid), signal.SIGKILL)
-        except (ProcessLookupError, ValueError):
-            pass
-for ns in reversed(spaces):
-    subprocess.run(["ip", "netns", "del", ns], capture_output=True)
-for link in reversed(links):
-    subprocess.run(["ip", "link", "del", link], capture_output=True)
-"""
 
 
 class NetnsSwarm(LocalSwarm):
@@ -123,7 +88,7 @@ class NetnsSwarm(LocalSwarm):
         for sub in ("config", "logs"):
             (self.out / sub).mkdir(parents=True, exist_ok=True)
         self._reaper = await asyncio.create_subprocess_exec(
-            self.options.python, "-c", _REAPER, stdin=asyncio.subprocess.PIPE,
+            self.options.python, "-c", REAPER, stdin=asyncio.subprocess.PIPE,
             stdout=asyncio.subprocess.DEVNULL, stderr=asyncio.subprocess.DEVNULL,
             process_group=0)
         try:
