@@ -668,17 +668,26 @@ class LocalSwarm:
             if self.hub is not None:
                 self.hub.close()
                 self.hub = None
-            reaper, self._reaper = self._reaper, None
-            if reaper is not None and reaper.stdin is not None:
-                with contextlib.suppress(ConnectionError):
-                    reaper.stdin.write(b"done\n")
-                    await reaper.stdin.drain()
-                    reaper.stdin.close()
-                with contextlib.suppress(TimeoutError):
-                    await asyncio.wait_for(reaper.wait(), 5.0)
-                if reaper.returncode is None:
-                    reaper.kill()
-                    await reaper.wait()
+            await self._tear_down()
+            await self._dismiss_reaper()
+
+    async def _tear_down(self) -> None:
+        """What is left once the children and the hub are gone (the namespace swarm's
+        routers and network); nothing on one host."""
+
+    async def _dismiss_reaper(self) -> None:
+        reaper, self._reaper = self._reaper, None
+        if reaper is None or reaper.stdin is None:
+            return
+        with contextlib.suppress(ConnectionError):
+            reaper.stdin.write(b"done\n")
+            await reaper.stdin.drain()
+            reaper.stdin.close()
+        with contextlib.suppress(TimeoutError):
+            await asyncio.wait_for(reaper.wait(), 5.0)
+        if reaper.returncode is None:
+            reaper.kill()
+            await reaper.wait()
 
     def leader_summary(self) -> dict[str, Any] | None:
         path = self.out / "leader.json"

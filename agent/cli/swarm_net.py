@@ -271,40 +271,15 @@ class NetnsSwarm(LocalSwarm):
             self._sim_stats.write_text(json.dumps({**merged, "vehicles": vehicles},
                                                   indent=1) + "\n")
 
-    async def close(self) -> None:
-        """Stop every child, close this process's session, stop the routers, delete the
-        namespaces and links, dismiss the reaper (idempotent)."""
-        try:
-            await self.stop_children(settle_s=0.0)
-        finally:
-            for handle in self._handles:
-                handle.close()
-            self._handles = []
-            if self.hub is not None:
-                self.hub.close()
-                self.hub = None
-            await asyncio.gather(*(c.stop(signal.SIGTERM) for c in self.routers.values()),
-                                 return_exceptions=True)
-            if not self._torn_down:
-                self._torn_down = True
-                errors = await asyncio.to_thread(self.net.delete)
-                for error in errors:
-                    self.log(f"tear-down: {error}")
-            await self._dismiss_reaper()
-
-    async def _dismiss_reaper(self) -> None:
-        reaper, self._reaper = self._reaper, None
-        if reaper is None or reaper.stdin is None:
-            return
-        with contextlib.suppress(ConnectionError):
-            reaper.stdin.write(b"done\n")
-            await reaper.stdin.drain()
-            reaper.stdin.close()
-        with contextlib.suppress(TimeoutError):
-            await asyncio.wait_for(reaper.wait(), 5.0)
-        if reaper.returncode is None:
-            reaper.kill()
-            await reaper.wait()
+    async def _tear_down(self) -> None:
+        """Stop the routers, delete the namespaces and links (once)."""
+        await asyncio.gather(*(c.stop(signal.SIGTERM) for c in self.routers.values()),
+                             return_exceptions=True)
+        if not self._torn_down:
+            self._torn_down = True
+            errors = await asyncio.to_thread(self.net.delete)
+            for error in errors:
+                self.log(f"tear-down: {error}")
 
 
 def cpu_seconds(pid: int) -> float | None:
