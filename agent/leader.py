@@ -198,11 +198,15 @@ class LeaderSettings:
     """Longest re-sending of the abort orders before an aborted leader ends anyway (>= 0)."""
     trust: TrustLimits = DEFAULT_LIMITS
     """Bounds of the trust rules for what the UAVs' messages say (agent.trust)."""
+    time_scale: float = 1.0
+    """Simulation only: the vehicles fly this many times faster than the leader's clock
+    (the agents' `time_scale`); what a UAV could have flown in a silence of its states
+    scales with it (> 0, at most agent.agent_config.MAX_TIME_SCALE)."""
 
     def __post_init__(self) -> None:
         positive = ("fleet_timeout_s", "stale_after_s", "republish_period_s",
                     "obstacle_republish_period_s", "command_max_age_s",
-                    "command_ack_timeout_s")
+                    "command_ack_timeout_s", "time_scale")
         non_negative = ("failsafe_grace_s", "stall_grace_s", "rebuild_window_s",
                         "finish_timeout_s", "link_grace_s", "abort_timeout_s")
         for name in positive:
@@ -723,7 +727,8 @@ class LeaderCore:
         if trail_comes_near(tuple(view.trail), point, radius):
             return True
         v_max = self.scenario.vehicles[self.scenario.vehicle_index(view.uav_id)].v_max
-        return any(gap_reaches(before, after, dt_s, point, v_max, radius)
+        scale = self.settings.time_scale  # the gaps are the leader's (wall) seconds
+        return any(gap_reaches(before, after, dt_s * scale, point, v_max, radius)
                    for before, after, dt_s in view.gaps)
 
     def _refuse_visit(self, reason: Rejection, waypoint_id: str, uav_id: str,

@@ -858,3 +858,18 @@ def test_gap_reaches_bounds_the_way_by_the_silence() -> None:
     assert gap_reaches((0.0, 0.0), (0.0, 0.0), 7.0, (20.0, 0.0), 5.0, 3.0)  # within radius
     assert not gap_reaches((0.0, 0.0), (0.0, 0.0, 0.0), 9.0, (1.0, 0.0), 5.0, 0.0)
     assert not gap_reaches((0.0, 0.0), (0.0, 0.0), float("nan"), (1.0, 0.0), 5.0, 0.0)
+
+
+def test_the_silence_is_judged_at_the_vehicles_time_scale() -> None:
+    """Simulated vehicles flying 8× faster than the leader's clock cover 8× the way in a
+    silence: a way back to its start by the second waypoint (~120 m) in 3.5 s, refused
+    at scale 1 (17.5 m of reach), is credited at scale 8 (140 m)."""
+    d, out = started(LeaderSettings(link_grace_s=0.0, time_scale=8.0))
+    routes = routes_of(out.assignments)
+    u = next(u for u, r in routes.items() if len(r) >= 2)
+    first, second = routes[u][0], routes[u][1]
+    fly_route(d, u, [first], 1)
+    d.now += 3.5
+    d.core.on_state(state(u, epoch=1, mode=AgentMode.FLYING, position=START[u],
+                          visited=[first, second]), d.now)
+    assert d.core.visits[second].uav_id == u

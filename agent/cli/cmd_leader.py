@@ -57,6 +57,9 @@ def add_arguments(p: argparse.ArgumentParser) -> None:
                    help="a UAV whose liveliness token went or whose state went stale is lost "
                         "only once its latest state is S seconds old (default 3; 0: a token "
                         "loss is immediate)")
+    p.add_argument("--time-scale", type=float, default=1.0, metavar="X",
+                   help="simulation only: the vehicles fly X times faster than real time "
+                        "(the agents' time_scale; default 1)")
     p.add_argument("--operator-id", action="append", default=None, metavar="ID",
                    help="take the operator's commands (skein ctl) from this operator id "
                         "(repeatable; default operator)")
@@ -84,6 +87,7 @@ def settings_from_args(args: argparse.Namespace) -> LeaderSettings:
             rebuild_window_s=args.rebuild_window,
             final_command=Command.LAND if args.land else Command.HOLD,
             link_grace_s=args.link_grace,
+            time_scale=args.time_scale,
             operator_ids=tuple(args.operator_id) if args.operator_id else DEFAULT_OPERATOR_IDS,
         )
     except LeaderSettingsError as exc:

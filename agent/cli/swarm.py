@@ -575,6 +575,7 @@ class LocalSwarm:
                 "--swarm", self.options.swarm, "--fleet-timeout",
                 f"{self.options.fleet_timeout_s:g}",
                 "--summary", str((self.out / "leader.json").resolve()),
+                "--time-scale", f"{self.options.time_scale:g}",
                 *(["--journal", str(self.journal_path.resolve())] if self.options.journal
                   else []),
                 *self.options.leader_args]
