@@ -9,14 +9,13 @@ does not take a UAV's waypoints away for a silence shorter than its link grace; 
 heal every waypoint is visited and credited once, or, if a partition made the leader and
 a UAV fly the same waypoint, the duplicates are counted and reported.
 
-Durations on 2 shared cores (load average 11-17): ~60 s (link cut), ~100 s (partition),
-80-190 s (router restart, with today's leader: without a link grace it drops the fleet
-and the first UAV back flies every waypoint left).
+Durations on 2 cores (load average about 3): ~48 s (link cut), ~48 s (partition),
+~40 s (router restart). A visit made while the leader did not hear the UAV is credited
+when the way by the waypoint fits in the silence (agent.trust.gap_reaches).
 """
 
 from __future__ import annotations
 
-import argparse
 import asyncio
 import itertools
 import math
@@ -29,7 +28,6 @@ from typing import TypeVar
 import pytest
 import yaml
 
-from agent.cli import cmd_leader
 from agent.cli.swarm import SwarmOptions
 from agent.cli.swarm_net import NetnsSwarm
 from replay.reader import read_messages
@@ -49,18 +47,9 @@ def run(body: Callable[[], Awaitable[T]], timeout_s: float = 240.0) -> T:
     return asyncio.run(bounded())
 
 
-def leader_flag(flag: str) -> bool:
-    parser = argparse.ArgumentParser()
-    cmd_leader.add_arguments(parser)
-    return any(flag in action.option_strings for action in parser._actions)
-
-
 def grace_args() -> tuple[str, ...]:
-    """The leader's link grace (`--link-grace`); without it, a longer `--stale-after`
-    (which covers a stale state but not a lost liveliness token)."""
-    if leader_flag("--link-grace"):
-        return ("--link-grace", f"{GRACE_S:g}")
-    return ("--stale-after", f"{GRACE_S:g}")
+    """The leader's link grace (`--link-grace`): longer than any silence these tests make."""
+    return ("--link-grace", f"{GRACE_S:g}")
 
 
 def lines(tmp_path: Path, count: int = 3) -> Path:
@@ -134,9 +123,7 @@ def test_the_ground_router_killed_and_restarted_the_mission_completes(tmp_path: 
     """Killed (SIGKILL) after the first visit, restarted 3 s later: the routers of the
     UAVs, the leader and the launcher reconnect and the mission completes, each waypoint
     credited once. The leader loses every liveliness token with its router: inside its
-    link grace (`--link-grace`) it keeps the fleet; a leader without one drops the
-    fleet and gives every waypoint left to the first UAV back (the mission still
-    completes, slowly: up to ~3 min under load)."""
+    link grace (`--link-grace`) it keeps the fleet."""
     out = tmp_path / "out"
 
     async def body() -> None:
