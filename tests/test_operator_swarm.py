@@ -129,7 +129,7 @@ def test_a_pilots_mode_change_is_a_hand_over_and_release_hands_back(tmp_path: Pa
 def test_the_leader_and_an_agent_killed_mid_mission_in_either_order(
         tmp_path: Path, first: str) -> None:
     options = SwarmOptions(scenario=lines_with_a_wall(tmp_path), out_dir=tmp_path / "out",
-                           time_scale=2.0, swarm="rs", record=False)
+                           time_scale=3.0, swarm="rs", record=False)
 
     async def body() -> None:
         async with LocalSwarm(options, log=lambda _: None) as swarm:

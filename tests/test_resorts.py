@@ -250,6 +250,9 @@ def _limits_error(vel: np.ndarray, lim: VehicleLimits) -> str:
 @given(acc=arrays(np.float64, (8, 3), elements=st.floats(-12.0, 12.0)),
        v0=arrays(np.float64, 3, elements=st.floats(-9.0, 9.0)), dim=st.sampled_from([2, 3]),
        dt=st.sampled_from([0.2, 1.0]))
+@example(acc=np.array([[-3.0, 0.0, 0.0]] + [[0.0, 0.0, 0.0]] * 4 + [[0.0, 1.953125e-03, 0.0]]
+                     + [[0.0, 0.0, 0.0]] * 2),
+         v0=np.array([-3.625, 3.0, 3.0]), dim=2, dt=0.2)  # a bisection bound lost to rounding
 def test_a_safe_rollout_keeps_every_limit_whatever_the_accelerations(
         acc: np.ndarray, v0: np.ndarray, dim: int, dt: float) -> None:
     """What the corridor's QP returns is rolled out through this guard: within a_max;

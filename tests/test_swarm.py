@@ -132,31 +132,8 @@ def test_an_agent_killed_mid_mission_has_its_waypoints_flown_by_others(tmp_path:
     run(body)
 
 
-def test_the_leader_killed_and_restarted_completes_the_mission(tmp_path: Path) -> None:
-    async def body() -> None:
-        async with LocalSwarm(options(two_lines(tmp_path), tmp_path / "out", 2.0),
-                              log=lambda _: None) as swarm:
-            await swarm.wait_for(lambda m: first_visits(m) >= 1, 60, "a first visit")
-            first = swarm.leader
-            assert first is not None
-            swarm.kill_leader(signal.SIGKILL)
-            assert await first.wait(10) == -signal.SIGKILL
-            epoch_before = swarm.monitor.epoch
-            second = await swarm.start_leader()
-            code = await swarm.wait_leader(90)
-            await swarm.finish(offline=False, plot=False, leader_exit=code)
-            assert code == 0, second.log_text()
-            assert_each_visited_once(swarm.monitor)
-            text = second.log_text()
-            assert "joined a mission in progress" in text and "epoch" in text
-            assert swarm.monitor.epoch > epoch_before
-            # the restarted leader assigned what was left, and those were flown
-            later = {e: r for e, r in swarm.monitor.routes_by_epoch.items() if e > epoch_before}
-            assert any(any(r.values()) for r in later.values()), swarm.monitor.routes_by_epoch
-            summary = swarm.leader_summary()
-            assert summary is not None and summary["duplicate_visits"] == []
-
-    run(body)
+# The leader killed and restarted mid-mission (on its journal, with an agent killed too,
+# in either order): tests/test_operator_swarm.py.
 
 
 async def longest_route_after_a_visit(swarm: LocalSwarm) -> tuple[str, tuple[str, ...]]:

@@ -53,10 +53,13 @@ def sanitise_setpoint(velocity: FloatArray, acceleration: FloatArray, limits: Ve
     return Setpoint(v, a)
 
 
-def _velocity_ok(v: FloatArray, limits: VehicleLimits) -> bool:
-    if float(np.linalg.norm(v)) > limits.v_max:
+def _velocity_ok(v: FloatArray, limits: VehicleLimits, scale: float = 1.0) -> bool:
+    """Within the limits, each × `scale` (`_SHRINK`: a hair inside, so that a norm taken
+    another way, with its own rounding, is within them too)."""
+    if float(np.linalg.norm(v)) > limits.v_max * scale:
         return False
-    return not (v.shape[0] == 3 and (v[2] > limits.climb or v[2] < -limits.descent))
+    return not (v.shape[0] == 3 and (v[2] > limits.climb * scale
+                                     or v[2] < -limits.descent * scale))
 
 
 def safe_rollout(p0: FloatArray, v0: FloatArray, acc: FloatArray, limits: VehicleLimits,
@@ -87,11 +90,13 @@ def safe_rollout(p0: FloatArray, v0: FloatArray, acc: FloatArray, limits: Vehicl
         a = clip_vector(a, a_lim)
         if not _velocity_ok(v, limits):
             a = _brake_accel(v, a_lim, dt)
-        elif not _velocity_ok(v + dt * a, limits):
+        elif not _velocity_ok(v + dt * a, limits, _SHRINK):
             lo, hi = 0.0, 1.0
             for _ in range(40):  # bisection on the step length; t = 0 is feasible
                 mid = 0.5 * (lo + hi)
-                if _velocity_ok(v + dt * mid * a, limits):
+                # the very expression `vel[k + 1]` is computed with below, a hair inside
+                # the limits: the bound that passed is the one kept, whatever the rounding
+                if _velocity_ok(v + dt * (a * mid), limits, _SHRINK):
                     lo = mid
                 else:
                     hi = mid
