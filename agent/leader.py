@@ -120,10 +120,12 @@ from planner.scenario import OnAbort, Scenario
 DEFAULT_LEADER_ID = "leader"
 TRAIL_STATES = 32
 """States kept per UAV to check its visits against (3 s at 10 Hz)."""
-TRAIL_GAP_S = 1.0
+TRAIL_GAP_S = 0.25
 """A silence longer than this [s, leader's clock] between two states of a UAV (they come
-at 5 Hz or more) is a gap in its trail: a visit in it is judged by reach (`gap_reaches`)."""
-TRAIL_GAPS = 8
+at 5 Hz or more: a state or more lost, a link cut, a router restart) is a gap in its
+trail: a visit in it is judged by reach (`gap_reaches`), never beyond what the vehicle
+could fly in it."""
+TRAIL_GAPS = 32
 """Gaps kept per UAV."""
 PENDING_VISIT_S = 2.0
 """How long a visit report waits for a state of its UAV newer than it."""
