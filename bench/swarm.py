@@ -25,7 +25,9 @@ launcher and the swarm's zenoh hub (`skein swarm`'s own).
                                     [--json bench/results/swarm.json]
 
 `--swarm-option` passes a field of `agent.cli.swarm.SwarmOptions` through (a YAML value,
-e.g. `secure=false`); `--hosts` is `--swarm-option hosts=...` for a launcher that has it.
+e.g. `secure=false`). `--hosts netns` (root) flies every run with each UAV and the ground
+station a network namespace of its own, a zenoh router each (`agent.cli.swarm_net`): the
+CPU table then has a vehicle process and a router per host, and each run its set-up times.
 
 The machine's 2 cores may be shared with other work: figures are noisy. The load average
 at the start of each run is reported with it; `--wait-load L` waits (up to 5 min) for the
@@ -51,7 +53,8 @@ import numpy as np
 import yaml
 
 from agent.agent_core import STALL_GRACE as OVERRUN_GRACE  # later than this × budget: overran
-from agent.cli.swarm import LocalSwarm, SwarmOptions
+from agent.cli.swarm import Child, LocalSwarm, SwarmOptions
+from agent.cli.swarm_net import NetnsSwarm
 from planner.scenario import scenario_from_dict
 from replay.reader import read_messages
 
@@ -147,20 +150,38 @@ def wait_for_load(limit: float | None, timeout_s: float = 300.0) -> None:
         time.sleep(5.0)
 
 
+def measured_pids(swarm: LocalSwarm) -> dict[str, int | None]:
+    """The processes whose CPU the bench reads: the agents, the leader, the vehicles (one
+    process on one host, one per host across namespaces), the routers (namespaces), and
+    this process (the launcher: the zenoh hub or a client, the monitor, this bench)."""
+    def pid(child: Child | None) -> int | None:
+        return child.pid if child is not None else None
+
+    pids = {u: c.pid for u, c in swarm.agents.items()}
+    pids["leader"] = pid(swarm.leader)
+    if isinstance(swarm, NetnsSwarm):
+        pids.update({f"sim-{u}": c.pid for u, c in swarm.sims.items()})
+        pids.update({f"router-{h}": c.pid for h, c in swarm.routers.items()})
+    else:
+        pids["sim"] = pid(swarm.sim)
+    pids["hub"] = os.getpid()
+    return pids
+
+
 async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
-              offline: bool, swarm_options: dict[str, Any] | None = None) -> dict[str, Any]:
-    """Fly one swarm at time scale 1; stop at the end of the mission or after `seconds`
-    of flight (from the first assignment)."""
+              offline: bool, swarm_options: dict[str, Any] | None = None,
+              hosts: str = "local") -> dict[str, Any]:
+    """Fly one swarm at time scale 1 (`hosts` local or netns); stop at the end of the
+    mission or after `seconds` of flight (from the first assignment)."""
     settings = {**SWARM_DEFAULTS, **(swarm_options or {})}
     options = SwarmOptions(scenario=scenario_path, out_dir=out, **settings)
     load = os.getloadavg()[0]
-    async with LocalSwarm(options, log=lambda _: None) as swarm:
+    swarm = NetnsSwarm(options, log=lambda _: None) if hosts == "netns" else \
+        LocalSwarm(options, log=lambda _: None)
+    async with swarm:
         await swarm.wait_for(lambda m: m.first_routes() is not None, 240, "an assignment")
         t0 = time.monotonic()
-        pids = {u: c.pid for u, c in swarm.agents.items()}
-        pids["leader"] = swarm.leader.pid if swarm.leader else None
-        pids["sim"] = swarm.sim.pid if swarm.sim else None
-        pids["hub"] = os.getpid()  # the launcher: the zenoh hub, the monitor, this bench
+        pids = measured_pids(swarm)
         cpu0 = {k: cpu_s(p) for k, p in pids.items()}
         # the latest reading of each process and when: the leader exits before the end
         last = {k: (c, t0) for k, c in cpu0.items()}
@@ -196,6 +217,10 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
         start, (end, t_end) = cpu0[k], last[k]
         cpu[k] = None if start is None or end is None or t_end <= t0 else \
             100.0 * (end - start) / (t_end - t0)
+    for total, prefix in (("sim", "sim-"), ("routers", "router-")):  # across namespaces
+        parts = [v for k, v in cpu.items() if k.startswith(prefix) and v is not None]
+        if parts:
+            cpu[total] = sum(parts)
     solves = {u: solve_figures(out / f"{u}.mcap", budget_s) for u in swarm.uav_ids}
     times = [t for s in solves.values() for t in s["solve_times_s"]]
     agent_cpu = [c for u, c in cpu.items() if u in swarm.uav_ids and c is not None]
@@ -206,7 +231,8 @@ async def fly(scenario_path: Path, out: Path, *, seconds: float | None,
     return {
         "scenario": scenario.name,
         "uavs": len(swarm.uav_ids),
-        "hosts": str(settings.get("hosts", "local")),
+        "hosts": hosts,
+        "setup_s": {k: round(v, 2) for k, v in getattr(swarm, "timings", {}).items()},
         "swarm_options": {k: v if isinstance(v, int | float | str | bool) else str(v)
                           for k, v in (swarm_options or {}).items()},
         "load_average_at_start": round(load, 2),
@@ -340,18 +366,24 @@ def main(argv: list[str] | None = None) -> int:
                              "average to fall under L")
     parser.add_argument("--swarm-option", action="append", default=[], metavar="KEY=VALUE",
                         help="a SwarmOptions field for every run (YAML value); repeatable")
-    parser.add_argument("--hosts", metavar="KIND",
-                        help="the launcher's hosts (e.g. netns): --swarm-option hosts=KIND")
+    parser.add_argument("--hosts", choices=("local", "netns"), default="local",
+                        help="every process on this host (default), or each UAV and the "
+                             "ground station a network namespace with its own router (root)")
     parser.add_argument("--json", type=Path, default=REPO / "bench" / "results" / "swarm.json")
     args = parser.parse_args(argv)
     counts = [int(c) for c in args.counts.split(",") if c.strip()]
     if args.repeat < 1:
         parser.error("--repeat must be >= 1")
-    items = list(args.swarm_option) + ([f"hosts={args.hosts}"] if args.hosts else [])
+    if args.hosts == "netns":
+        from agent.cli.swarm_hosts import netns_problem
+
+        problem = netns_problem()
+        if problem is not None:
+            parser.error(f"--hosts netns {problem}")
     try:
-        swarm_options = parse_swarm_options(items)
+        swarm_options = parse_swarm_options(args.swarm_option)
     except ValueError as exc:
-        parser.error(f"{exc} (this launcher has no such option)")
+        parser.error(str(exc))
 
     async def body(work: Path) -> list[dict[str, Any]]:
         runs = []
@@ -359,7 +391,7 @@ def main(argv: list[str] | None = None) -> int:
             wait_for_load(args.wait_load)
             print(f"paper mission, time scale 1 ({PAPER.name}) ...", flush=True)
             runs.append(await fly(PAPER, work / "paper", seconds=None, offline=True,
-                                  swarm_options=swarm_options))
+                                  swarm_options=swarm_options, hosts=args.hosts))
         for k in range(args.repeat):
             for n in counts:
                 path = work / f"lanes-{n}.yaml"
@@ -368,7 +400,8 @@ def main(argv: list[str] | None = None) -> int:
                 print(f"{n} UAVs, time scale 1, at most {args.seconds:g} s of flight "
                       f"(load {os.getloadavg()[0]:.2f}) ...", flush=True)
                 runs.append(await fly(path, work / f"lanes-{n}-{k + 1}", seconds=args.seconds,
-                                      offline=False, swarm_options=swarm_options))
+                                      offline=False, swarm_options=swarm_options,
+                                      hosts=args.hosts))
         return runs
 
     if args.work is not None:

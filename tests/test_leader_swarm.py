@@ -15,8 +15,6 @@ from __future__ import annotations
 
 import asyncio
 import json
-import subprocess
-import sys
 from collections.abc import Awaitable, Callable
 from pathlib import Path
 from typing import TypeVar
@@ -95,16 +93,6 @@ def test_the_scripted_operator_goes_pauses_resumes_and_aborts(tmp_path: Path) ->
     run(body)
 
 
-def _sim_has_battery() -> bool:
-    out = subprocess.run([sys.executable, "-m", "agent.cli", "sim", "--help"],
-                         capture_output=True, text=True, timeout=60)
-    return "--battery" in out.stdout
-
-
-@pytest.mark.skipif(not _sim_has_battery(),
-                    reason="needs the simulator's battery model (`skein sim --battery "
-                           "UAV=FRACTION`), which this tree's simulator lacks; the leader's "
-                           "battery rules are covered by tests/test_leader_lifecycle.py")
 def test_a_weak_battery_is_sent_home_and_its_waypoints_flown_by_others(
         tmp_path: Path) -> None:
     scenario = tmp_path / "small.yaml"

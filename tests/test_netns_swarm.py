@@ -23,14 +23,16 @@ from cryptography import x509
 
 from agent.cli.main import main
 from agent.cli.swarm_hosts import leftovers, netns_problem
-from tests.test_swarm import processes_mentioning
+from tests.test_swarm import processes_mentioning, read_until_assigned
 
 REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "examples" / "paper-2d.yaml"
 UAVS = ("uav1", "uav2", "uav3", "uav4")
 PROBLEM = netns_problem()
-needs_netns = pytest.mark.skipif(PROBLEM is not None,
-                                 reason=f"network namespaces cannot be made: {PROBLEM}")
+needs_netns = pytest.mark.skipif(
+    PROBLEM is not None,
+    reason=f"hosts as network namespaces cannot be made here: {PROBLEM} (CI runs as root, so "
+           "CI runs these; the same processes on one host are run by tests/test_swarm.py)")
 pytestmark = pytest.mark.integration
 
 
@@ -122,17 +124,8 @@ def started_until_assigned(out: Path) -> Iterator[subprocess.Popen[str]]:
                                     "--swarm", "stop", "--no-record"),
                             stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True,
                             start_new_session=True, env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    assert proc.stdout is not None
     try:
-        deadline = time.monotonic() + 90
-        seen = []
-        for line in proc.stdout:
-            seen.append(line)
-            if "leader: epoch 1" in line:
-                break
-            assert time.monotonic() < deadline, "".join(seen)
-        else:
-            raise AssertionError("".join(seen))
+        read_until_assigned(proc, 90)
         yield proc
     finally:
         if proc.poll() is None:

@@ -142,8 +142,9 @@ def tiny_tmpfs(tmp_path: Path, size_kib: int) -> Iterator[Path]:
         # A real full disk needs a filesystem the test may fill: mounting a tmpfs needs
         # root or CAP_SYS_ADMIN (CI runs as root, so CI runs these). Without it the
         # recorder's ENOSPC path is still exercised by test_dev_full_write_errors_never_raise.
-        pytest.skip(f"a full disk is made by mounting a small tmpfs, which needs root or "
-                    f"CAP_SYS_ADMIN: {proc.stderr.strip()}")
+        pytest.skip(f"a real full disk is a small tmpfs mounted here, which needs root or "
+                    f"CAP_SYS_ADMIN ({proc.stderr.strip()}); the recorder's ENOSPC path is "
+                    f"still run by test_dev_full_write_errors_never_raise")
     try:
         yield mount
     finally:
@@ -222,7 +223,8 @@ def test_dev_full_write_errors_never_raise(tmp_path: Path) -> None:
     if not os.path.exists("/dev/full"):
         # /dev/full is Linux's always-full device (every write fails with ENOSPC); elsewhere
         # the full-disk path is exercised by the tmpfs tests above.
-        pytest.skip("needs Linux's /dev/full (an always-full device); not on this system")
+        pytest.skip("needs Linux's /dev/full (every write fails with ENOSPC), absent on this "
+                    "system; the full-disk path is still run by the tmpfs tests")
     link = tmp_path / "full.mcap"
     link.symlink_to("/dev/full")
     rec = Recorder(link, if_exists=IfExists.OVERWRITE, chunk_size=500, flush_interval_s=None,

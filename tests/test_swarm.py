@@ -294,6 +294,20 @@ def processes_mentioning(text: str) -> list[int]:
     return pids
 
 
+def read_until_assigned(proc: subprocess.Popen[str], timeout_s: float) -> None:
+    """Read `skein swarm`'s output until the leader's first epoch (AssertionError with
+    what it said, if it ends or `timeout_s` passes first)."""
+    assert proc.stdout is not None
+    deadline = time.monotonic() + timeout_s
+    seen = []
+    for line in proc.stdout:
+        seen.append(line)
+        if "leader: epoch 1" in line:
+            return
+        assert time.monotonic() < deadline, "".join(seen)
+    raise AssertionError("".join(seen))
+
+
 def start_command_until_assigned(tmp_path: Path) -> subprocess.Popen[str]:
     """`skein swarm` on the small scenario, returned once the leader has assigned."""
     scenario = small_scenario(tmp_path)
@@ -302,16 +316,7 @@ def start_command_until_assigned(tmp_path: Path) -> subprocess.Popen[str]:
          str(tmp_path / "out"), "--time-scale", "2", "--swarm", "stop", "--no-record"],
         stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, start_new_session=True,
         env={**os.environ, "PYTHONUNBUFFERED": "1"})
-    assert proc.stdout is not None
-    deadline = time.monotonic() + 60
-    seen = []
-    for line in proc.stdout:
-        seen.append(line)
-        if "leader: epoch 1" in line:
-            break
-        assert time.monotonic() < deadline, "".join(seen)
-    else:
-        raise AssertionError("".join(seen))
+    read_until_assigned(proc, 60)
     # the command, the reaper's children: sim, leader, 3 agents
     assert len(processes_mentioning(str(tmp_path))) >= 6
     return proc

@@ -51,23 +51,19 @@ def run(args: argparse.Namespace) -> int:
 
     logging.basicConfig(level=args.log_level.upper(), stream=sys.stderr,
                         format="%(asctime)s %(levelname)s %(name)s: %(message)s")
+    from agent.cli.authenticated import require_authenticated
     from comms.config import as_config
-    from comms.security import authentication_problem, insecure_text
     from planner.fields import ScenarioError
 
     config = load_agent_config(args.config, uav_id=args.uav_id, mavlink_url=args.mavlink_url)
     scenario = load_scenario(config.scenario)
     try:
-        problem = authentication_problem(as_config(config.zenoh))
+        zenoh_config = as_config(config.zenoh)
     except CommsConfigError as exc:
         raise ScenarioError("zenoh", str(exc)) from None
     what = f"zenoh config {config.zenoh}" if not isinstance(config.zenoh, dict) else \
         "the inline zenoh config"
-    if problem is not None and not args.insecure:
-        raise ScenarioError("zenoh", insecure_text(what, problem))
-    if problem is not None:
-        print(f"warning: {what} is not authenticated ({problem}): running insecure",
-              file=sys.stderr, flush=True)
+    require_authenticated(zenoh_config, what, "zenoh", insecure=args.insecure)
     agent = UavAgent(config, scenario, notifier=SdNotifier.from_environ())
     if config.recording is not None:
         check_recording_dir(recording_path(config.recording, config.uav_id, time.time()).parent)

@@ -19,7 +19,6 @@ or configuration error (one line on stderr).
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 from typing import Any
 
@@ -62,10 +61,10 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
     import time
 
+    from agent.cli.authenticated import config_name, require_authenticated
     from comms.config import CommsConfigError, as_config
     from comms.keys import KeyExprError, validate_id
     from comms.messages import AckResult, CommandAck, ControlAction, OperatorCommand
-    from comms.security import authentication_problem, insecure_text
     from comms.session import CommsError, Received, SwarmSession
     from planner.fields import ScenarioError
 
@@ -80,12 +79,8 @@ def run(args: argparse.Namespace) -> int:
         if args.uav is not None:
             validate_id(args.uav, "UAV")
         config: Any = as_config(args.zenoh)
-        problem = authentication_problem(config)
-        if problem is not None and not args.insecure:
-            raise ScenarioError("--zenoh", insecure_text(f"zenoh config {args.zenoh}", problem))
-        if problem is not None:
-            print(f"warning: zenoh config {args.zenoh} is not authenticated ({problem}): "
-                  "running insecure", file=sys.stderr, flush=True)
+        require_authenticated(config, config_name(args.zenoh), "--zenoh",
+                              insecure=args.insecure)
     except (CommsConfigError, KeyExprError) as exc:
         raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "ids",
                             str(exc)) from None

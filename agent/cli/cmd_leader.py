@@ -4,7 +4,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import sys
 from pathlib import Path
 from typing import TYPE_CHECKING, Any
 
@@ -98,11 +97,11 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from agent.cli.authenticated import config_name, require_authenticated
     from agent.leader_journal import JournalError, LeaderJournal, read_journal, start_event
     from agent.leader_runtime import LeaderResult, run_leader
     from comms.config import CommsConfigError, as_config
     from comms.keys import KeyExprError, validate_id
-    from comms.security import authentication_problem, insecure_text
     from comms.session import SwarmSession
     from planner.fields import ScenarioError
     from planner.scenario import load_scenario
@@ -121,14 +120,8 @@ def run(args: argparse.Namespace) -> int:
         validate_id(args.swarm, "--swarm")
         validate_id(args.leader_id, "--leader-id")
         config: Any = as_config(args.zenoh if args.zenoh is not None else {})
-        problem = authentication_problem(config)
-        what = f"zenoh config {args.zenoh}" if args.zenoh is not None else \
-            "zenoh's default config (no --zenoh)"
-        if problem is not None and not args.insecure:
-            raise ScenarioError("--zenoh", insecure_text(what, problem))
-        if problem is not None:
-            print(f"warning: {what} is not authenticated ({problem}): running insecure",
-                  file=sys.stderr, flush=True)
+        require_authenticated(config, config_name(args.zenoh), "--zenoh",
+                              insecure=args.insecure)
         session = SwarmSession.open(config, args.swarm)
     except (CommsConfigError, KeyExprError) as exc:
         raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "ids",

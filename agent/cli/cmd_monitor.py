@@ -71,11 +71,11 @@ def run(args: argparse.Namespace) -> int:
     import asyncio
     import signal
 
+    from agent.cli.authenticated import config_name, require_authenticated
     from agent.cli.monitor_display import Display
     from agent.cli.monitor_view import GroundView
     from comms.config import CommsConfigError, as_config
     from comms.keys import KeyExprError, validate_id
-    from comms.security import authentication_problem, insecure_text
     from comms.session import SwarmSession
     from planner.fields import ScenarioError
     from planner.scenario import load_scenario
@@ -89,14 +89,8 @@ def run(args: argparse.Namespace) -> int:
     except (CommsConfigError, KeyExprError) as exc:
         raise ScenarioError("--zenoh" if isinstance(exc, CommsConfigError) else "--swarm",
                             str(exc)) from None
-    problem = authentication_problem(config)
-    what = f"zenoh config {args.zenoh}" if args.zenoh is not None else \
-        "zenoh's default config (no --zenoh)"
-    if problem is not None and not args.insecure:
-        raise ScenarioError("--zenoh", insecure_text(what, problem))
-    if problem is not None:
-        print(f"warning: {what} is not authenticated ({problem}): running insecure",
-              file=sys.stderr, flush=True)
+    problem = require_authenticated(config, config_name(args.zenoh), "--zenoh",
+                                    insecure=args.insecure)
 
     def say(line: str) -> None:
         print(line, flush=True)

@@ -11,7 +11,6 @@ and STOPPING=1 when it closes.
 from __future__ import annotations
 
 import argparse
-import sys
 from pathlib import Path
 
 HELP = ("run a zenoh router (router mode of the zenoh library) on a config file, until "
@@ -35,22 +34,17 @@ def run(args: argparse.Namespace) -> int:
 
     import zenoh
 
+    from agent.cli.authenticated import config_name, require_authenticated
     from agent.sdnotify import SdNotifier
     from comms.config import CommsConfigError, apply_overrides, config_from_file, zenoh_error_text
-    from comms.security import authentication_problem, insecure_text
     from planner.fields import ScenarioError
 
     try:
         config = apply_overrides(config_from_file(args.config), {"mode": "router"})
     except CommsConfigError as exc:
         raise ScenarioError("--config", str(exc)) from None
-    problem = authentication_problem(config)
-    what = f"zenoh config {args.config}"
-    if problem is not None and not args.insecure:
-        raise ScenarioError("--config", insecure_text(what, problem))
-    if problem is not None:
-        print(f"warning: {what} is not authenticated ({problem}): running insecure",
-              file=sys.stderr, flush=True)
+    require_authenticated(config, config_name(args.config), "--config",
+                          insecure=args.insecure)
     stop = threading.Event()
 
     def on_signal(signum: int, frame: object) -> None:

@@ -544,9 +544,13 @@ class LocalSwarm:
         path.write_text(yaml.safe_dump(config, sort_keys=False))
         return path
 
+    def _exec_prefix(self, name: str) -> list[str]:
+        """What runs child `name`'s command line (the namespace swarm: in its host)."""
+        return []
+
     async def _spawn(self, name: str, args: Sequence[str]) -> Child:
-        child = Child(name, [self.options.python, "-m", "agent.cli", *args],
-                      self.out / "logs" / f"{name}.log")
+        child = Child(name, [*self._exec_prefix(name), self.options.python, "-m", "agent.cli",
+                             *args], self.out / "logs" / f"{name}.log")
         await child.start()
         if self._reaper is not None and self._reaper.stdin is not None and child.pid:
             self._registered.add(child.pid)

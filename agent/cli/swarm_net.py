@@ -32,12 +32,10 @@ reaper sees its pipe close and does it.
 from __future__ import annotations
 
 import asyncio
-import contextlib
 import json
 import signal
 import time
-from collections.abc import Callable, Sequence
-from pathlib import Path
+from collections.abc import Callable
 from typing import Any
 
 from agent.cli.swarm import REAPER, Child, LocalSwarm, SwarmError, SwarmOptions
@@ -178,17 +176,8 @@ class NetnsSwarm(LocalSwarm):
             return base
         return GROUND  # the leader(s), the operator's `skein ctl`
 
-    async def _spawn(self, name: str, args: Sequence[str]) -> Child:
-        host = self.net[self.host_of(name)]
-        child = Child(name, [*host.exec_prefix(), self.options.python, "-m", "agent.cli",
-                             *args], self.out / "logs" / f"{name}.log")
-        await child.start()
-        if self._reaper is not None and self._reaper.stdin is not None and child.pid:
-            self._registered.add(child.pid)
-            self._reaper.stdin.write(f"add {child.pid}\n".encode())
-            with contextlib.suppress(ConnectionError):
-                await self._reaper.stdin.drain()
-        return child
+    def _exec_prefix(self, name: str) -> list[str]:
+        return self.net[self.host_of(name)].exec_prefix()
 
     async def start_router(self, host: str, *, wait: bool = True) -> Child:
         """Start `host`'s router (again, after `kill_router`)."""
@@ -221,16 +210,6 @@ class NetnsSwarm(LocalSwarm):
 
     def kill_router(self, host: str, sig: int = signal.SIGKILL) -> None:
         self.routers[host].send_signal(sig)
-
-    def cpu_by_child(self) -> dict[str, float]:
-        """CPU seconds used so far by each running child (name -> s)."""
-        used: dict[str, float] = {}
-        for child in self._children():
-            if child.running and child.pid is not None:
-                cpu = cpu_seconds(child.pid)
-                if cpu is not None:
-                    used[child.name] = cpu
-        return used
 
     # --- running --------------------------------------------------------------------
 
@@ -282,16 +261,4 @@ class NetnsSwarm(LocalSwarm):
                 self.log(f"tear-down: {error}")
 
 
-def cpu_seconds(pid: int) -> float | None:
-    """User + system CPU seconds of a live process (and its reaped children), or None."""
-    import os
-
-    try:
-        fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    except OSError:
-        return None
-    ticks = sum(int(x) for x in fields[11:15])
-    return ticks / os.sysconf("SC_CLK_TCK")
-
-
-__all__ = ["NetnsSwarm", "cpu_seconds"]
+__all__ = ["NetnsSwarm"]
