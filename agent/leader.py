@@ -64,10 +64,10 @@ Decisions:
 from __future__ import annotations
 
 import math
-from collections import deque
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass, field, replace
 from enum import StrEnum
+from functools import partial
 from typing import Any
 
 from agent.leader_orders import (
@@ -93,7 +93,6 @@ from agent.trust import (
     gossip_corroborated,
     next_epoch,
     rebuild_epoch,
-    trail_comes_near,
     visit_radius_m,
 )
 from comms.codec import to_json_obj
@@ -118,17 +117,10 @@ from comms.messages import (
 from planner.scenario import OnAbort, Scenario
 
 DEFAULT_LEADER_ID = "leader"
-TRAIL_STATES = 32
-"""States kept per UAV to check its visits against (3 s at 10 Hz)."""
-TRAIL_GAP_S = 0.25
-"""A silence longer than this [s, leader's clock] between two states of a UAV (they come
-at 5 Hz or more: a state or more lost, a link cut, a router restart) is a gap in its
-trail: a visit in it is judged by reach (`gap_reaches`), never beyond what the vehicle
-could fly in it."""
-TRAIL_GAPS = 32
-"""Gaps kept per UAV."""
 PENDING_VISIT_S = 2.0
-"""How long a visit report waits for a state of its UAV newer than it."""
+"""How long [s, leader's clock] a UAV's claim of a visit (its report, or its own list in
+its states) waits for its states to show the pass before it is refused (counted). States
+come late, out of order or in bursts over a lossy link; a pass shown later still counts."""
 MAX_PENDING = 16
 """Visit reports waiting per UAV, at most."""
 
@@ -292,14 +284,16 @@ class UavView:
     state_at: float | None = None
     fault_since: float | None = None
     """Leader's clock when the UAV began reporting a fault mode (None: not in one)."""
-    trail: deque[tuple[float, ...]] = field(default_factory=lambda: deque(maxlen=TRAIL_STATES))
-    """Positions of its latest states, oldest first: where its own states put it."""
+    last: tuple[tuple[float, ...], int, float] | None = None
+    """Its newest state so far (by stamp): position, stamp_ns, the leader's clock then."""
+    passed: set[str] = field(default_factory=set)
+    """Waypoints it held that its states show it passed (`LeaderCore._note_passes`)."""
+    nearest: dict[str, float] = field(default_factory=dict)
+    """Its nearest state yet to each waypoint it held and has not passed [m] (the log)."""
+    claims: dict[str, float] = field(default_factory=dict)
+    """Waypoints its states list as visited, not yet shown passed: since when."""
     pending: list[tuple[WaypointVisited, float]] = field(default_factory=list)
-    """Visit reports waiting for a state newer than them (with the leader's clock)."""
-    gaps: deque[tuple[tuple[float, ...], tuple[float, ...], float]] = field(
-        default_factory=lambda: deque(maxlen=TRAIL_GAPS))
-    """Silences in its states (a link cut, a router restart, a partition): the position
-    before, the position after, and the leader's seconds between them."""
+    """Visit reports waiting for its states to show the pass (with the leader's clock)."""
 
 
 @dataclass(frozen=True)
@@ -323,6 +317,9 @@ class LeaderCore:
         self.phase = Phase.WAITING
         self.views: dict[str, UavView] = {v.id: UavView(v.id) for v in scenario.vehicles}
         self._positions = {w.id: tuple(float(x) for x in w.position) for w in scenario.waypoints}
+        self._visit_radius = visit_radius_m(scenario.planning.step.waypoint_tolerance,
+                                            scenario.dim, settings.trust)
+        self._v_max = {v.id: v.v_max for v in scenario.vehicles}
         self.visits: dict[str, VisitRecord] = {}
         self.duplicate_visits: list[tuple[str, str]] = []
         """(waypoint id, UAV id) of every visit by a UAV other than the first visitor."""
@@ -427,12 +424,9 @@ class LeaderCore:
             self.rejections.count(Rejection.VISIT_FAR, f"state of {state.uav_id}: "
                                   f"{len(state.position_enu_m)}D position")
             return
-        position = tuple(state.position_enu_m)
-        if view.state_at is not None and view.trail and now - view.state_at > TRAIL_GAP_S:
-            view.gaps.append((view.trail[-1], position, now - view.state_at))
+        self._note_passes(view, tuple(state.position_enu_m), state.stamp_ns, now)
         view.state = state
         view.state_at = now
-        view.trail.append(position)
         if state.mode in FAULT_MODES:
             if view.fault_since is None:
                 view.fault_since = now
@@ -448,7 +442,7 @@ class LeaderCore:
             self._in_progress_since = now
         for waypoint_id in state.visited_waypoint_ids:
             self._own_record(waypoint_id, state, now)
-        self._recheck_pending(view, state, now)
+        self._recheck_pending(view, now)
         for uav_id, waypoint_id in visit_pairs(state.known_visits):
             if uav_id not in self.views:
                 self._unknown(f"known visit by unknown UAV {uav_id!r}")
@@ -720,31 +714,69 @@ class LeaderCore:
             return None
         return waypoint_id in routes.get(uav_id, ())
 
+    def _note_passes(self, view: UavView, position: tuple[float, ...], stamp_ns: int,
+                     now: float) -> None:
+        """Note the waypoints a UAV held that this state shows it passed: the state within
+        the visit radius of one, or the leg from its newest state before (by stamp) to this
+        one could have passed by it (`agent.trust.gap_reaches`: the way by the waypoint
+        within v_max × the leg's time, the later of the leader's seconds between the two
+        arrivals and the UAV's between the two stamps). Every leg counts, short or long (a
+        lost state, a burst after a congested link, a cut, a partition), and a pass is
+        kept: a claim judged before or after the states that show it is judged the same.
+        The UAV's own states are its word of where it was; the reach only holds a claim
+        to them and to what the vehicle could fly."""
+        last = view.last
+        if last is not None and stamp_ns < last[1]:
+            last = None  # out of order: the state alone, no leg
+        else:
+            view.last = (position, stamp_ns, now)
+        held = self._ever_held.get(view.uav_id)
+        if not held:
+            return
+        dt_s = 0.0
+        if last is not None:  # the gaps are the leader's (wall) seconds: at the vehicles' speed
+            dt_s = max(now - last[2], (stamp_ns - last[1]) * 1e-9) * self.settings.time_scale
+        for waypoint_id in held - view.passed:
+            point = self._positions[waypoint_id]
+            if len(point) != len(position):
+                continue
+            distance = math.dist(position, point)
+            if distance <= self._visit_radius or (last is not None and gap_reaches(
+                    last[0], position, dt_s, point, self._v_max[view.uav_id],
+                    self._visit_radius)):
+                view.passed.add(waypoint_id)
+                view.nearest.pop(waypoint_id, None)
+            else:
+                view.nearest[waypoint_id] = min(distance,
+                                                view.nearest.get(waypoint_id, math.inf))
+
     def _near(self, view: UavView, waypoint_id: str) -> bool:
-        """The UAV's states pass near the waypoint, or it could have flown by it in a
-        silence of its states (a visit made while the leader did not hear it)."""
-        radius = visit_radius_m(self.scenario.planning.step.waypoint_tolerance, self.scenario.dim,
-                                self.settings.trust)
-        point = self._positions[waypoint_id]
-        if trail_comes_near(tuple(view.trail), point, radius):
-            return True
-        v_max = self.scenario.vehicles[self.scenario.vehicle_index(view.uav_id)].v_max
-        scale = self.settings.time_scale  # the gaps are the leader's (wall) seconds
-        return any(gap_reaches(before, after, dt_s * scale, point, v_max, radius)
-                   for before, after, dt_s in view.gaps)
+        """The UAV's states show it passed the waypoint (`_note_passes`)."""
+        return waypoint_id in view.passed
+
+    def _far_detail(self, view: UavView, waypoint_id: str, what: str) -> str:
+        """Why `_near` said no, for the log: the nearest of its states to the waypoint."""
+        nearest = view.nearest.get(waypoint_id, math.inf)
+        return (f"{what}: its nearest state {nearest:.1f} m, radius {self._visit_radius:.1f} m, "
+                f"and no leg between two of its states could have passed by it")
 
     def _refuse_visit(self, reason: Rejection, waypoint_id: str, uav_id: str,
-                      detail: str) -> None:
+                      detail: str | Callable[[], str]) -> None:
+        """Counted once per waypoint and visitor (its states keep listing it); `detail`
+        (or what it returns, called only then) goes to the log."""
         if (waypoint_id, uav_id) in self._refused_visits:
-            return  # counted once: its states keep listing it
+            return
         if len(self._refused_visits) < 65536:
             self._refused_visits.add((waypoint_id, uav_id))
-        self.rejections.count(reason, f"visit of {waypoint_id} by {uav_id}: {detail}")
+        text = detail if isinstance(detail, str) else detail()
+        self.rejections.count(reason, f"visit of {waypoint_id} by {uav_id}: {text}")
 
     def _own_record(self, waypoint_id: str, state: UavState, now: float) -> None:
         """A waypoint in a UAV's own list of visits: counts when the UAV held it in an
-        epoch of this leader and its states passed near it, or, restarted, when it was
-        visited before this leader (the UAV's own record is all there is)."""
+        epoch of this leader and its states show it passed it (a claim waits up to
+        `PENDING_VISIT_S` for them before it is refused, and counts whenever they come),
+        or, restarted, when it was visited before this leader (the UAV's own record is
+        all there is)."""
         uav_id = state.uav_id
         if waypoint_id not in self._positions:
             self._unknown(f"visit of unknown waypoint {waypoint_id!r}")
@@ -752,24 +784,28 @@ class LeaderCore:
         first = self.visits.get(waypoint_id)
         if first is not None and first.uav_id == uav_id:
             return
+        view = self.views[uav_id]
         if self._rebuilding:  # the UAV's own record is all there is of the time before
             self._visit(waypoint_id, uav_id, state.mission_epoch, now)
         elif waypoint_id in self._ever_held.get(uav_id, ()):
-            if self._near(self.views[uav_id], waypoint_id):
+            if self._near(view, waypoint_id):
+                view.claims.pop(waypoint_id, None)
                 self._visit(waypoint_id, uav_id, state.mission_epoch, now)
-            elif not any(v.waypoint_id == waypoint_id for v, _ in self.views[uav_id].pending):
-                self._refuse_visit(Rejection.VISIT_FAR, waypoint_id, uav_id, "own record")
+            elif now - view.claims.setdefault(waypoint_id, now) > PENDING_VISIT_S:
+                self._refuse_visit(Rejection.VISIT_FAR, waypoint_id, uav_id,
+                                   partial(self._far_detail, view, waypoint_id, "own record"))
         else:
             self._refuse_visit(Rejection.VISIT_NOT_HELD, waypoint_id, uav_id, "own record")
 
-    def _recheck_pending(self, view: UavView, state: UavState, now: float) -> None:
+    def _recheck_pending(self, view: UavView, now: float) -> None:
         keep: list[tuple[WaypointVisited, float]] = []
         for visit, since in view.pending:
             if self._near(view, visit.waypoint_id):
                 self._visit(visit.waypoint_id, visit.uav_id, visit.mission_epoch, now)
-            elif state.stamp_ns > visit.stamp_ns or now - since > PENDING_VISIT_S:
+            elif now - since > PENDING_VISIT_S:
                 self._refuse_visit(Rejection.VISIT_FAR, visit.waypoint_id, visit.uav_id,
-                                   "its states do not pass near the waypoint")
+                                   partial(self._far_detail, view, visit.waypoint_id,
+                                           "its report"))
             else:
                 keep.append((visit, since))
         view.pending = keep

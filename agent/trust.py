@@ -217,30 +217,16 @@ def check_assignment(assignment: Assignment, *, leader_id: str, current_epoch: i
 # --- visits --------------------------------------------------------------------------
 
 
-def trail_comes_near(trail: Sequence[Sequence[float]], point: Sequence[float],
-                     radius_m: float) -> bool:
-    """Whether one of a UAV's recent state positions is within `radius_m` of `point`
-    (Euclidean). Samples, not the polyline through them: a forged far-away position
-    between two real ones cannot draw a line across the map."""
-    p = np.asarray(point, dtype=np.float64)
-    for q in trail:
-        r = np.asarray(q, dtype=np.float64)
-        if r.shape == p.shape and float(np.linalg.norm(r - p)) <= radius_m:
-            return True
-    return False
-
-
 def gap_reaches(before: Sequence[float], after: Sequence[float], dt_s: float,
                 point: Sequence[float], v_max: float, radius_m: float) -> bool:
-    """Whether a UAV silent for `dt_s` (no state heard between a state at `before` and the
-    next at `after`) could have passed within `radius_m` of `point` meanwhile: the way
-    before → point → after, less the radius at the point, within `v_max` × `dt_s`. A
-    visit made while the link was down is credited; one no vehicle could have flown is
-    not (the silence bounds the lie)."""
-    b, a, p = (np.asarray(x, dtype=np.float64) for x in (before, after, point))
-    if not (b.shape == a.shape == p.shape) or not (dt_s > 0 and math.isfinite(dt_s)):
+    """Whether a UAV that was at `before` and, `dt_s` later, at `after` (a leg between
+    two of its states: consecutive, or either side of a silence) could have passed
+    within `radius_m` of `point` meanwhile: the way before → point → after, less the
+    radius at the point, within `v_max` × `dt_s`. A visit made while the link was down is
+    credited; one no vehicle could have flown is not (the time bounds the claim)."""
+    if not (len(before) == len(after) == len(point)) or not (dt_s >= 0 and math.isfinite(dt_s)):
         return False
-    way = float(np.linalg.norm(p - b)) + float(np.linalg.norm(a - p)) - 2.0 * radius_m
+    way = math.dist(point, before) + math.dist(after, point) - 2.0 * radius_m
     return way <= v_max * dt_s
 
 
@@ -424,6 +410,5 @@ __all__ = [
     "next_epoch",
     "prescreen",
     "rebuild_epoch",
-    "trail_comes_near",
     "visit_radius_m",
 ]

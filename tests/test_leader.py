@@ -3,12 +3,15 @@ task assignment (planner.tasking through agent.leader_routes) solving its reques
 
 from __future__ import annotations
 
+import dataclasses
+import math
 from collections.abc import Mapping, Sequence
 
 import numpy as np
 import pytest
 
 from agent.leader import (
+    PENDING_VISIT_S,
     AssignRequest,
     LeaderCore,
     LeaderSettings,
@@ -331,11 +334,50 @@ def test_a_visit_of_a_waypoint_held_by_another_is_refused() -> None:
     arrive(d, other, w)
     assert w not in d.core.visits
     assert d.core.rejections.by_reason() == {"visit_not_held": 1}
-    # ... and its own claim from afar, in its states, is refused too (counted once)
+    # ... and its own claim from afar, in its states, is refused too once it has waited
+    # PENDING_VISIT_S for states that show the pass (counted once)
     d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
-    d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
+    assert d.core.rejections.by_reason() == {"visit_not_held": 1}  # waiting
+    for _ in range(2):
+        d.now += PENDING_VISIT_S
+        d.core.on_state(state(owner, epoch=1, mode=AgentMode.FLYING, visited=(w,)), d.now)
     assert w not in d.core.visits
     assert d.core.rejections.by_reason() == {"visit_not_held": 1, "visit_far": 1}
+
+
+def test_a_pass_is_kept_and_a_leg_is_timed_by_the_later_of_arrivals_and_stamps() -> None:
+    """States over a congested link come late, in bursts, out of order. A pass its states
+    showed counts for a claim that comes any time after (not only while the state is
+    among the latest), and a leg between two states is timed by their stamps when they
+    arrive together: a waypoint between them is passed if the vehicle could fly it."""
+    d, out = started()
+    routes = routes_of(out.assignments)
+    u = next(u for u, r in routes.items() if len(r) >= 2)
+    first, second = routes[u][0], routes[u][1]
+    a, b = POS[first], POS[second]
+    beyond = tuple(2 * q - p for p, q in zip(a, b, strict=True))  # past the second
+    leg_s = 2.0 * math.dist(a, b) / 5.0  # a → b → beyond at v_max 5 m/s
+
+    def at(position: Sequence[float], stamp_s: float, visited: Sequence[str]) -> UavState:
+        return dataclasses.replace(state(u, epoch=1, mode=AgentMode.FLYING, position=position,
+                                         visited=visited), stamp_ns=round(stamp_s * 1e9))
+
+    # a burst: the state at the first waypoint and one beyond the second arrive together
+    d.core.on_state(at(a, 1.0, [first]), d.now)
+    d.core.on_state(at(beyond, 1.0 + leg_s, [first]), d.now + 0.01)
+    # 40 states later (more than any window of latest states), the claim: credited
+    for k in range(40):
+        d.core.on_state(at(beyond, 2.0 + leg_s + k * 0.1, [first]), d.now + 0.02)
+    d.core.on_state(at(beyond, 6.0 + leg_s, [first, second]), d.now + 0.03)
+    assert d.core.visits[second].uav_id == u
+    # the same burst with stamps too close for the way: no pass, the claim refused
+    d2, _ = started()
+    d2.core.on_state(at(a, 1.0, [first]), d2.now)
+    d2.core.on_state(at(beyond, 1.5, [first, second]), d2.now + 0.01)
+    d2.now += PENDING_VISIT_S + 0.1
+    d2.core.on_state(at(beyond, 1.6, [first, second]), d2.now)
+    assert second not in d2.core.visits
+    assert d2.core.rejections.by_reason() == {"visit_far": 1}
 
 
 # --- losses -----------------------------------------------------------------------------
@@ -844,6 +886,9 @@ def test_a_visit_made_in_a_silence_of_its_states_is_credited_if_it_could_be_flow
     d2, _ = started()
     fly_route(d2, u, [first], 1)
     d2.now += 1.5
+    d2.core.on_state(state(u, epoch=1, mode=AgentMode.FLYING, position=START[u],
+                           visited=[first, second]), d2.now)
+    d2.now += PENDING_VISIT_S + 0.1  # the claim waited for states that show the pass
     d2.core.on_state(state(u, epoch=1, mode=AgentMode.FLYING, position=START[u],
                            visited=[first, second]), d2.now)
     assert second not in d2.core.visits

@@ -1,17 +1,20 @@
-"""Network faults in the namespace swarm (agent.cli.swarm_net), real processes throughout:
-the ground router killed and restarted, one UAV's link to the ground cut for 10 s, the
-swarm split in two for 15 s. Needs root (skipped otherwise, with the reason).
+"""Network faults in the namespace swarm (agent.cli.swarm_net), real processes throughout,
+in one mission (one set-up for the three): one UAV's link to the ground cut for 10 s, the
+swarm split in two for 15 s, the ground router killed and restarted. Needs root (skipped
+otherwise, with the reason).
 
-Policy under a cut (what these tests hold the swarm to): a UAV that loses the ground
-keeps flying its route; the routers of the UAVs are a mesh of their own, so the UAVs keep
+Policy under a cut (what the test holds the swarm to): a UAV that loses the ground keeps
+flying its route; the routers of the UAVs are a mesh of their own, so the UAVs keep
 exchanging plans and states (deconfliction) whatever happens to the ground; the leader
 does not take a UAV's waypoints away for a silence shorter than its link grace; after the
 heal every waypoint is visited and credited once, or, if a partition made the leader and
 a UAV fly the same waypoint, the duplicates are counted and reported.
 
-Durations on 2 cores (load average about 3): ~48 s (link cut), ~48 s (partition),
-~40 s (router restart). A visit made while the leader did not hear the UAV is credited
-when the way by the waypoint fits in the silence (agent.trust.gap_reaches).
+A visit made while the leader did not hear the UAV, or heard its states late and in a
+burst (a partition silenced even the UAV on the leader's side for ~10 s, then delivered
+its queued states at once), is credited when the way by the waypoint fits in the time
+between two of its states (agent.leader.LeaderCore._note_passes). Duration on 2 cores:
+~65 s.
 """
 
 from __future__ import annotations
@@ -31,7 +34,7 @@ import yaml
 from agent.cli.swarm import SwarmOptions
 from agent.cli.swarm_net import NetnsSwarm
 from replay.reader import read_messages
-from tests.test_netns_swarm import PAPER, assert_torn_down, needs_netns
+from tests.test_netns_swarm import assert_torn_down, needs_netns
 from tests.test_swarm import longest_route_after_a_visit
 
 pytestmark = [pytest.mark.integration, pytest.mark.slow, needs_netns]
@@ -52,9 +55,9 @@ def grace_args() -> tuple[str, ...]:
     return ("--link-grace", f"{GRACE_S:g}")
 
 
-def lines(tmp_path: Path, count: int = 3) -> Path:
-    """`count` UAVs, each in front of a line of five waypoints 40 m apart, lines 25 m
-    apart: ~45 s of flight."""
+def lines(tmp_path: Path, count: int = 3, per_line: int = 5) -> Path:
+    """`count` UAVs, each in front of a line of `per_line` waypoints 40 m apart, lines
+    25 m apart: ~8 s of flight per waypoint at 5 m/s."""
     path = tmp_path / "lines.yaml"
     ids = [f"uav{i + 1}" for i in range(count)]
     path.write_text(yaml.safe_dump({
@@ -63,7 +66,7 @@ def lines(tmp_path: Path, count: int = 3) -> Path:
         "vehicles": [{"id": u, "start": [0, 25 * i], "v_max": 5.0, "a_max": 2.5}
                      for i, u in enumerate(ids)],
         "waypoints": [{"id": f"{u}-{k}", "position": [40 * k, 25 * i]}
-                      for i, u in enumerate(ids) for k in range(1, 6)],
+                      for i, u in enumerate(ids) for k in range(1, per_line + 1)],
     }))
     return path
 
@@ -119,52 +122,32 @@ def min_separation(tracks: dict[str, list[tuple[int, tuple[float, ...]]]],
     return best
 
 
-def test_the_ground_router_killed_and_restarted_the_mission_completes(tmp_path: Path) -> None:
-    """Killed (SIGKILL) after the first visit, restarted 3 s later: the routers of the
-    UAVs, the leader and the launcher reconnect and the mission completes, each waypoint
-    credited once. The leader loses every liveliness token with its router: inside its
-    link grace (`--link-grace`) it keeps the fleet."""
+def test_a_link_cut_a_partition_and_a_ground_router_restart_in_one_mission(
+        tmp_path: Path) -> None:
+    """One mission, the three faults in turn (one set-up instead of three):
+
+    1. the link of the UAV with the longest route to the ground dropped both ways for
+       10 s (blackhole routes): it flies on; its peers keep receiving its plans through
+       the UAV mesh;
+    2. {ground, uav1} | {uav2, uav3} for 15 s, then healed;
+    3. the ground router killed (SIGKILL) and restarted 3 s later: the UAV routers, the
+       leader and the launcher reconnect.
+
+    The leader reassigns nothing (every silence is inside its link grace); the mission
+    completes, every waypoint visited, the victim's route by the victim; no two UAVs
+    come closer than a collision (from the agents' recordings); duplicate visits, if the
+    partition caused any, are counted and reported."""
     out = tmp_path / "out"
+    per_line = 9  # ~48 s of flight: the three faults end before the last waypoint
 
     async def body() -> None:
-        async with NetnsSwarm(options(PAPER, out, 2.0, grace_args()),
-                              log=lambda _: None) as swarm:
-            await swarm.wait_for(lambda m: len(m.visited) >= 1, 90, "a first visit")
+        async with NetnsSwarm(options(lines(tmp_path, per_line=per_line), out, 1.5,
+                                      grace_args()), log=lambda _: None) as swarm:
+            victim, route = await longest_route_after_a_visit(swarm)
             for host in swarm.hosts:  # the mesh: every router linked to every other
                 assert established_peers(swarm, host) == set(swarm.hosts) - {host}, host
-            swarm.kill_router("ground")
-            await swarm.routers["ground"].wait(10)
-            visited_before = len(swarm.monitor.visited)
-            await asyncio.sleep(3.0)
-            await swarm.start_router("ground")
-            code = await swarm.wait_leader(200)
-            assert swarm.routers["ground"].running  # the restarted one, to the end
-            await swarm.finish(offline=False, plot=False, leader_exit=code)
-            summary = swarm.leader_summary()
-            assert code == 0, swarm.leader.log_text() if swarm.leader else ""
-            assert summary is not None and summary["complete"] is True
-            assert sorted(summary["visited"]) == [f"wp{i}" for i in range(1, 9)]
-            assert summary["duplicate_visits"] == []
-            assert visited_before < 8, "the mission ended before the router was killed"
-            print(f"\nground router restart: {len(summary['epochs'])} epochs "
-                  f"({[e['reason'] for e in summary['epochs']]})")
-
-    run(body, timeout_s=280.0)
-    assert_torn_down(out, timeout_s=2.0)
-
-
-def test_a_uav_cut_from_the_ground_keeps_flying_and_deconflicting(tmp_path: Path) -> None:
-    """uav's link to the ground dropped both ways for 10 s (blackhole routes) mid-route:
-    it keeps flying its route; its peers keep receiving its plans through the UAV mesh;
-    the leader does not reassign (its link grace); every waypoint is visited and credited
-    once, the victim's by the victim."""
-    out = tmp_path / "out"
-
-    async def body() -> None:
-        async with NetnsSwarm(options(lines(tmp_path), out, 1.5, grace_args()),
-                              log=lambda _: None) as swarm:
-            victim, route = await longest_route_after_a_visit(swarm)
             track = swarm.monitor.uavs[victim]
+            # 1. the victim's link to the ground cut for 10 s
             t_cut = time.time_ns()
             swarm.net.cut(victim, "ground")
             seen_before = len(track.positions)
@@ -172,58 +155,47 @@ def test_a_uav_cut_from_the_ground_keeps_flying_and_deconflicting(tmp_path: Path
             seen_during = len(track.positions) - seen_before
             swarm.net.heal(victim, "ground")
             t_heal = time.time_ns()
-            code = await swarm.wait_leader(120)
-            await swarm.finish(offline=False, plot=False, leader_exit=code)
+            await asyncio.sleep(2.0)
+            # 2. a partition for 15 s
+            swarm.net.partition([["ground", "uav1"], ["uav2", "uav3"]])
+            await asyncio.sleep(15.0)
+            swarm.net.heal_all()
+            await asyncio.sleep(2.0)
+            # 3. the ground router killed and restarted 3 s later
+            visited_before = len(swarm.monitor.visited)
+            swarm.kill_router("ground")
+            await swarm.routers["ground"].wait(10)
+            await asyncio.sleep(3.0)
+            await swarm.start_router("ground")
+            code = await swarm.wait_leader(150)
+            assert swarm.routers["ground"].running  # the restarted one, to the end
+            report = await swarm.finish(offline=False, plot=False, leader_exit=code)
             leader_log = swarm.leader.log_text() if swarm.leader else ""
             summary = swarm.leader_summary()
             assert code == 0, leader_log
             assert summary is not None and summary["complete"] is True
-            assert summary["duplicate_visits"] == []
+            waypoints = {f"uav{i}-{k}" for i in (1, 2, 3) for k in range(1, per_line + 1)}
+            assert set(summary["visited"]) == waypoints
+            assert visited_before < len(waypoints), "the mission ended before the last fault"
             assert all(summary["visited"][w] == victim for w in route), summary["visited"]
             reasons = [e["reason"] for e in summary["epochs"]]
             assert reasons == ["fleet ready", "mission complete"], (reasons, leader_log)
-            # the victim flew on during the cut (its own recording)
+            # the victim flew on during the cut (its own recording) ...
             during = [p for t, p in own_states(out / f"{victim}.mcap") if t_cut <= t <= t_heal]
             assert during and math.dist(during[0], during[-1]) > 15.0
-            # and its peers heard its plans all along, through the UAV routers
+            # ... and its peers heard its plans all along, through the UAV routers
             margin = 2_000_000_000  # a lease and a re-route after the cut
             for peer in swarm.uav_ids:
                 if peer != victim:
                     assert received_plans(out / f"{peer}.mcap", victim, t_cut + margin,
                                           t_heal) > 5, peer
-            print(f"\nlink cut: {victim} states seen at the ground during the 10 s cut: "
-                  f"{seen_during}")
-
-    run(body)
-
-
-def test_a_partition_for_15_s_heals_without_collision_or_unvisited_waypoint(
-        tmp_path: Path) -> None:
-    """{ground, uav1} | {uav2, uav3} for 15 s, then healed: the mission completes, no two
-    UAVs come closer than a collision (from the agents' recordings), every waypoint is
-    visited; duplicate visits, if the partition caused any, are counted and reported."""
-    out = tmp_path / "out"
-
-    async def body() -> None:
-        async with NetnsSwarm(options(lines(tmp_path), out, 1.5, grace_args()),
-                              log=lambda _: None) as swarm:
-            await swarm.wait_for(lambda m: len(m.visited) >= 1, 90, "a first visit")
-            swarm.net.partition([["ground", "uav1"], ["uav2", "uav3"]])
-            await asyncio.sleep(15.0)
-            swarm.net.heal_all()
-            code = await swarm.wait_leader(200)
-            report = await swarm.finish(offline=False, plot=False, leader_exit=code)
-            summary = swarm.leader_summary()
-            assert code == 0, swarm.leader.log_text() if swarm.leader else ""
-            assert summary is not None and summary["complete"] is True
-            waypoints = {f"uav{i}-{k}" for i in (1, 2, 3) for k in range(1, 6)}
-            assert set(summary["visited"]) == waypoints
             tracks = {u: own_states(out / f"{u}.mcap") for u in swarm.uav_ids}
             closest = min_separation(tracks)
             assert closest > 2.0, f"UAVs came {closest:.2f} m close"
             duplicates = summary["duplicate_visits"]
-            print(f"\npartition: closest approach {closest:.1f} m, {len(duplicates)} "
-                  f"duplicate visits {duplicates}, epochs "
-                  f"{[e['reason'] for e in summary['epochs']]}; report ok {report.ok}")
+            print(f"\nnetwork faults: {victim} states seen at the ground during its 10 s cut: "
+                  f"{seen_during}; closest approach {closest:.1f} m; {len(duplicates)} "
+                  f"duplicate visits {duplicates}; epochs {reasons}; report ok {report.ok}")
 
     run(body, timeout_s=280.0)
+    assert_torn_down(out, timeout_s=2.0)

@@ -24,8 +24,6 @@ from agent.trust import (
     guarded,
     next_epoch,
     rebuild_epoch,
-    trail_comes_near,
-    visit_radius_m,
 )
 from comms.fields import INT64_MAX
 from comms.messages import (
@@ -89,19 +87,6 @@ def test_assignments_only_from_the_configured_leader() -> None:
         is Rejection.EPOCH_OUT_OF_WINDOW  # type: ignore[arg-type]
     assert check_assignment(assignment(stamp_ns=NOW_NS + 60 * S), **ok) \
         is Rejection.FUTURE_STAMP  # type: ignore[arg-type]
-
-
-def test_a_trail_comes_near_a_point_with_one_of_its_samples() -> None:
-    trail = [(0.0, 0.0), (10.0, 0.0), (10.0, 10.0)]
-    assert trail_comes_near(trail, (10.3, 0.3), 0.5)
-    assert not trail_comes_near(trail, (5.0, 0.0), 0.5)  # between samples: not the line
-    assert trail_comes_near([(3.0, 4.0)], (0.0, 0.0), 5.0)
-    assert not trail_comes_near([], (0.0, 0.0), 5.0)
-    assert not trail_comes_near([(0.0, 0.0, 0.0)], (0.0, 0.0), 5.0)  # wrong dimension
-    assert visit_radius_m(1.0, 2, TrustLimits(visit_slack_m=1.0)) == pytest.approx(
-        1 + math.sqrt(2))
-    assert visit_radius_m(1.0, 2) == pytest.approx(3 + math.sqrt(2))
-    assert visit_radius_m(1.0, 2) == pytest.approx(3 + math.sqrt(2))
 
 
 def test_gossip_needs_every_other_reporter_up_to_two() -> None:

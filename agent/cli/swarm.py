@@ -79,6 +79,8 @@ from replay.sim.stats import StatsFileError
 DEFAULT_SWARM = "local"
 STOP_TIMEOUT_S = 8.0
 """How long each stop signal (SIGINT, then SIGTERM) is given before the next."""
+LOG_TAIL_LINES = 40
+"""How much of the leader's log a mission that did not complete reports."""
 
 # The reaper: a process of its own that outlives a killed launcher. It reads "add PGID" /
 # "del PGID" (process groups), "ns NAME" and "link NAME" (network namespaces and links of
@@ -635,7 +637,9 @@ class LocalSwarm:
                 return code
             self.check_children()
             if time.monotonic() >= deadline:
-                raise SwarmError(f"the mission did not complete within {timeout_s:g} s")
+                tail = "\n".join(leader.log_text().splitlines()[-LOG_TAIL_LINES:])
+                raise SwarmError(f"the mission did not complete within {timeout_s:g} s; "
+                                 f"the leader's last lines:\n{tail}")
 
     # --- the end --------------------------------------------------------------------
 
