@@ -67,8 +67,9 @@ async def run_leader(
 
     Subscriptions and the liveliness watch feed the core; `tick` runs every `tick_s`
     and right after every solve; solves run in a worker thread. With no zenoh peer or
-    router after `alone_warning_s` (zenoh opens a session whose authentication fails
-    without an error) it says so, once. `journal`: where events are appended; `resume`:
+    router ever, after `alone_warning_s` (zenoh opens a session whose authentication
+    fails without an error), it says so, once (a router lost later, a restart, is not a
+    set-up error: the liveliness tokens and the link grace handle it). `journal`: where events are appended; `resume`:
     what a journal held (the core takes it up before the first tick).
     """
     core = LeaderCore(scenario, settings, clock())
@@ -160,8 +161,9 @@ async def run_leader(
     try:
         async with asyncio.TaskGroup() as tasks:
             while True:
-                if not warned_alone and clock() - started >= alone_warning_s and \
-                        not session.peers() and not session.routers():
+                if not warned_alone and (session.peers() or session.routers()):
+                    warned_alone = True  # connected once: a later loss is not a set-up error
+                elif not warned_alone and clock() - started >= alone_warning_s:
                     warned_alone = True
                     log(f"warning: no zenoh peer or router after {alone_warning_s:g} s: "
                         "check the endpoints, the certificates (or the password)")

@@ -39,10 +39,10 @@ def run(body: Callable[[], Awaitable[T]], timeout_s: float = 180.0) -> T:
     return asyncio.run(bounded())
 
 
-def lines_with_a_wall(tmp_path: Path) -> Path:
-    """Two UAVs, five waypoints 40 m apart in front of each (about 40 s of flight), and a
-    wall across the first row between its first and second waypoints that no one knows
-    of until a sensor sees it (20 m)."""
+def lines_with_a_wall(tmp_path: Path, per_row: int = 5) -> Path:
+    """Two UAVs, `per_row` waypoints 40 m apart in front of each (about 8 s of flight per
+    waypoint), and a wall across the first row between its first and second waypoints
+    that no one knows of until a sensor sees it (20 m)."""
     path = tmp_path / "walled.yaml"
     path.write_text(yaml.safe_dump({
         "name": "walled", "dimensions": 2, "safety_margin": 1.0, "sensor_range": 20.0,
@@ -50,7 +50,7 @@ def lines_with_a_wall(tmp_path: Path) -> Path:
         "vehicles": [{"id": "a", "start": [0, 0], "v_max": 5.0, "a_max": 2.5},
                      {"id": "b", "start": [0, 50], "v_max": 5.0, "a_max": 2.5}],
         "waypoints": [{"id": f"{row}{i}", "position": [40 * i, y]}
-                      for row, y in (("a", 0), ("b", 50)) for i in range(1, 6)],
+                      for row, y in (("a", 0), ("b", 50)) for i in range(1, per_row + 1)],
         "obstacles": [{"id": "wall", "min": [58, -8], "max": [62, 8], "known": False}],
     }))
     return path

@@ -173,6 +173,7 @@ def test_a_link_cut_a_partition_and_a_ground_router_restart_in_one_mission(
             leader_log = swarm.leader.log_text() if swarm.leader else ""
             summary = swarm.leader_summary()
             assert code == 0, leader_log
+            assert "no zenoh peer" not in leader_log  # a router restart is no set-up error
             assert summary is not None and summary["complete"] is True
             waypoints = {f"uav{i}-{k}" for i in (1, 2, 3) for k in range(1, per_line + 1)}
             assert set(summary["visited"]) == waypoints

@@ -125,11 +125,12 @@ def test_a_pilots_mode_change_is_a_hand_over_and_release_hands_back(tmp_path: Pa
     run(body)
 
 
-@pytest.mark.parametrize("first", ["leader", "agent"])
-def test_the_leader_and_an_agent_killed_mid_mission_in_either_order(
-        tmp_path: Path, first: str) -> None:
-    options = SwarmOptions(scenario=lines_with_a_wall(tmp_path), out_dir=tmp_path / "out",
-                           time_scale=3.0, swarm="rs", record=False)
+def test_the_leader_and_an_agent_killed_mid_mission_in_both_orders(tmp_path: Path) -> None:
+    """One mission, three SIGKILLs in turn: the leader, then an agent (the agent restarted
+    under a resumed leader), then the leader again (the leader resumed with an agent that
+    restarted before)."""
+    options = SwarmOptions(scenario=lines_with_a_wall(tmp_path, per_row=7),
+                           out_dir=tmp_path / "out", time_scale=3.0, swarm="rs", record=False)
 
     async def body() -> None:
         async with LocalSwarm(options, log=lambda _: None) as swarm:
@@ -141,7 +142,7 @@ def test_the_leader_and_an_agent_killed_mid_mission_in_either_order(
             await swarm.wait_for(lambda m: m.visited_by("a") >= 1, 60, "a's first visit")
             visited_by_a = set(m.uavs["a"].state.visited_waypoint_ids  # type: ignore[union-attr]
                                if m.uavs["a"].state else ())
-            timings: dict[str, float] = {}
+            timings: list[tuple[str, float]] = []
 
             async def restart_leader() -> None:
                 epoch = m.epoch
@@ -152,19 +153,24 @@ def test_the_leader_and_an_agent_killed_mid_mission_in_either_order(
                 assert await killed.wait(10) == -signal.SIGKILL
                 await swarm.start_leader()
                 await swarm.wait_for(lambda m: m.epoch > epoch, 60, "the resumed epoch")
-                timings["leader restart to its first epoch"] = time.monotonic() - t0
+                timings.append(("leader restart to its first epoch", time.monotonic() - t0))
 
             async def restart_agent() -> None:
                 t0 = time.monotonic()
                 await swarm.restart_agent("a", signal.SIGKILL)
-                await swarm.wait_for(lambda m: m.uavs["a"].alive and mode_of(m, "a") in (
-                    AgentMode.FLYING, AgentMode.HOLDING), 60, "a back in offboard")
-                timings["agent restart to offboard"] = time.monotonic() - t0
+                started_ns = time.time_ns()  # the killed agent's states are older
 
-            steps = (restart_leader, restart_agent) if first == "leader" else \
-                (restart_agent, restart_leader)
-            for step in steps:
+                def back(m: SwarmMonitor) -> bool:
+                    state = m.uavs["a"].state
+                    return state is not None and state.stamp_ns > started_ns and \
+                        state.mode in (AgentMode.FLYING, AgentMode.HOLDING)
+
+                await swarm.wait_for(back, 60, "a back in offboard")
+                timings.append(("agent restart to offboard", time.monotonic() - t0))
+
+            for step in (restart_leader, restart_agent, restart_leader):
                 await step()
+            assert not m.complete, "the mission ended before the last restart"
             code = await swarm.wait_leader(150)
             await swarm.finish(offline=False, plot=False, leader_exit=code)
             second = swarm.leader
@@ -180,7 +186,7 @@ def test_the_leader_and_an_agent_killed_mid_mission_in_either_order(
             # The restarted agent knows its earlier visits (from the assignments' known
             # visits) and flew none of them again: the monitor would have seen a repeat.
             assert visited_by_a <= {w for g in state.known_visits for w in g.waypoint_ids}
-            print(f"{first} first: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings.items())
+            print("\nrestarts: " + ", ".join(f"{k} {v:.1f} s" for k, v in timings)
                   + f" (time scale {options.time_scale:g})")
 
     run(body)

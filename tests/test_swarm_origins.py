@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "examples" / "paper-2d.yaml"
 PLAN = REPO / "examples" / "paper-2d.plan"
 FLEET = REPO / "examples" / "paper-2d-fleet.yaml"
-TIME_SCALE = 1.5
+TIME_SCALE = 3.0
 MISSION_TIME_REL = 0.05
 """The live mission time may differ from the metric offline one by this much."""
 # Where each vehicle's EKF origin lies in the scenario frame [m]: 360 to 570 m from the
