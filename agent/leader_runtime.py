@@ -69,8 +69,9 @@ async def run_leader(
     and right after every solve; solves run in a worker thread. With no zenoh peer or
     router ever, after `alone_warning_s` (zenoh opens a session whose authentication
     fails without an error), it says so, once (a router lost later, a restart, is not a
-    set-up error: the liveliness tokens and the link grace handle it). `journal`: where events are appended; `resume`:
-    what a journal held (the core takes it up before the first tick).
+    set-up error: the liveliness tokens and the link grace handle it). `journal`: where
+    events are appended; `resume`: what a journal held (the core takes it up before the
+    first tick).
     """
     core = LeaderCore(scenario, settings, clock())
     if resume is not None:
