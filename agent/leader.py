@@ -723,19 +723,26 @@ class LeaderCore:
         arrivals and the UAV's between the two stamps). Every leg counts, short or long (a
         lost state, a burst after a congested link, a cut, a partition), and a pass is
         kept: a claim judged before or after the states that show it is judged the same.
+        A state older than the newest (by stamp) stands alone, unless it is older by more
+        than the clock skew: the UAV's clock stepped back (NTP, GPS time at boot), and the
+        leg is timed by the arrivals alone.
         The UAV's own states are its word of where it was; the reach only holds a claim
         to them and to what the vehicle could fly."""
         last = view.last
-        if last is not None and stamp_ns < last[1]:
-            last = None  # out of order: the state alone, no leg
-        else:
+        leg_s = 0.0
+        if last is None or stamp_ns >= last[1]:
             view.last = (position, stamp_ns, now)
+            if last is not None:
+                leg_s = max(now - last[2], (stamp_ns - last[1]) * 1e-9)
+        elif (last[1] - stamp_ns) * 1e-9 > self.settings.trust.clock_skew_s:
+            view.last = (position, stamp_ns, now)  # its clock stepped back: arrivals time it
+            leg_s = now - last[2]
+        else:
+            last = None  # a late state, out of order: on its own, no leg
         held = self._ever_held.get(view.uav_id)
         if not held:
             return
-        dt_s = 0.0
-        if last is not None:  # the gaps are the leader's (wall) seconds: at the vehicles' speed
-            dt_s = max(now - last[2], (stamp_ns - last[1]) * 1e-9) * self.settings.time_scale
+        dt_s = leg_s * self.settings.time_scale  # at the vehicles' speed (simulation)
         for waypoint_id in held - view.passed:
             point = self._positions[waypoint_id]
             if len(point) != len(position):

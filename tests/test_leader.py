@@ -378,6 +378,12 @@ def test_a_pass_is_kept_and_a_leg_is_timed_by_the_later_of_arrivals_and_stamps()
     d2.core.on_state(at(beyond, 1.6, [first, second]), d2.now)
     assert second not in d2.core.visits
     assert d2.core.rejections.by_reason() == {"visit_far": 1}
+    # the UAV's clock steps back an hour between the two states (NTP at boot): the leg is
+    # timed by the arrivals, and a way that fits in them is a pass
+    d3, _ = started()
+    d3.core.on_state(at(a, 7200.0, [first]), d3.now)
+    d3.core.on_state(at(beyond, 3600.0, [first, second]), d3.now + leg_s + 0.5)
+    assert d3.core.visits[second].uav_id == u
 
 
 # --- losses -----------------------------------------------------------------------------
