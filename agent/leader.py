@@ -194,7 +194,7 @@ class LeaderSettings:
     """Bounds of the trust rules for what the UAVs' messages say (agent.trust)."""
     time_scale: float = 1.0
     """Simulation only: the vehicles fly this many times faster than the leader's clock
-    (the agents' `time_scale`); what a UAV could have flown in a silence of its states
+    (the agents' `time_scale`); what a UAV could have flown between two of its states
     scales with it (> 0, at most agent.agent_config.MAX_TIME_SCALE)."""
 
     def __post_init__(self) -> None:
@@ -743,7 +743,9 @@ class LeaderCore:
         if not held:
             return
         dt_s = leg_s * self.settings.time_scale  # at the vehicles' speed (simulation)
-        for waypoint_id in held - view.passed:
+        for waypoint_id in held:
+            if waypoint_id in view.passed:
+                continue
             point = self._positions[waypoint_id]
             if len(point) != len(position):
                 continue

@@ -158,14 +158,14 @@ async def run_leader(
         f"{len(scenario.waypoints)} waypoints; leader id {settings.leader_id}; "
         "waiting for the fleet")
     started = clock()
-    warned_alone = False
+    alone_checked = False
     try:
         async with asyncio.TaskGroup() as tasks:
             while True:
-                if not warned_alone and (session.peers() or session.routers()):
-                    warned_alone = True  # connected once: a later loss is not a set-up error
-                elif not warned_alone and clock() - started >= alone_warning_s:
-                    warned_alone = True
+                if not alone_checked and (session.peers() or session.routers()):
+                    alone_checked = True  # connected once: a later loss is not a set-up error
+                elif not alone_checked and clock() - started >= alone_warning_s:
+                    alone_checked = True
                     log(f"warning: no zenoh peer or router after {alone_warning_s:g} s: "
                         "check the endpoints, the certificates (or the password)")
                 try:

@@ -31,8 +31,9 @@ UAVS = ("uav1", "uav2", "uav3", "uav4")
 PROBLEM = netns_problem()
 needs_netns = pytest.mark.skipif(
     PROBLEM is not None,
-    reason=f"hosts as network namespaces cannot be made here: {PROBLEM} (CI runs as root, so "
-           "CI runs these; the same processes on one host are run by tests/test_swarm.py)")
+    reason=f"hosts as network namespaces cannot be made here: {PROBLEM}; they need root and "
+           "iproute2, which CI has, so CI runs these. The swarm's processes on one host are "
+           "run by tests/test_swarm.py; the network faults are run only here")
 pytestmark = pytest.mark.integration
 
 
