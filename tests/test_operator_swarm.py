@@ -91,8 +91,11 @@ def test_a_pilots_mode_change_is_a_hand_over_and_release_hands_back(tmp_path: Pa
             await swarm.wait_for(lambda m: mode_of(m, "b") is AgentMode.OPERATOR, 20,
                                  "b reported operator")
             t_operator = time.monotonic()
+            # an epoch is one assignment per UAV: read its routes once the others' have come
             await swarm.wait_for(lambda m: m.epoch > epoch_before and
-                                 not flies(m, m.epoch, "b"), 30, "b's waypoints reassigned")
+                                 not flies(m, m.epoch, "b") and
+                                 {"a", "c"} <= set(m.commands_by_epoch.get(m.epoch, {})), 30,
+                                 "b's waypoints reassigned")
             t_reassigned = time.monotonic()
             left = [w for w in ("b2", "b3", "b4") if w not in m.visited]
             routes = m.routes_by_epoch[m.epoch]
