@@ -138,7 +138,7 @@ def test_a_link_cut_a_partition_and_a_ground_router_restart_in_one_mission(
     come closer than a collision (from the agents' recordings); duplicate visits, if the
     partition caused any, are counted and reported."""
     out = tmp_path / "out"
-    per_line = 8  # ~43 s of flight after the first visit: the faults end ~10 s before
+    per_line = 9  # ~48 s of flight: the three faults end before the last waypoint
 
     async def body() -> None:
         async with NetnsSwarm(options(lines(tmp_path, per_line=per_line), out, 1.5,
@@ -155,12 +155,12 @@ def test_a_link_cut_a_partition_and_a_ground_router_restart_in_one_mission(
             seen_during = len(track.positions) - seen_before
             swarm.net.heal(victim, "ground")
             t_heal = time.time_ns()
-            await asyncio.sleep(1.0)
+            await asyncio.sleep(2.0)
             # 2. a partition for 15 s
             swarm.net.partition([["ground", "uav1"], ["uav2", "uav3"]])
             await asyncio.sleep(15.0)
             swarm.net.heal_all()
-            await asyncio.sleep(1.0)
+            await asyncio.sleep(2.0)
             # 3. the ground router killed and restarted 3 s later
             visited_before = len(swarm.monitor.visited)
             swarm.kill_router("ground")

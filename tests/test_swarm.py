@@ -1,14 +1,13 @@
 """The whole swarm with real processes: `skein sim`, one `skein agent` per UAV and
 `skein leader`, over zenoh on loopback and UDP MAVLink through MAVSDK (agent.cli.swarm).
 
-Time scale 4: the vehicles and the agents run four times faster than real time. The
-command's own paper mission (summary, plot, recordings that replay) is flown in
-tests/test_swarm_origins.py, geo-referenced with the vehicles' origins apart.
+Time scale 4: the vehicles and the agents run four times faster than real time.
 """
 
 from __future__ import annotations
 
 import asyncio
+import json
 import os
 import signal
 import subprocess
@@ -31,6 +30,7 @@ from tests.test_leader import SMALL
 pytestmark = pytest.mark.integration
 
 REPO = Path(__file__).resolve().parents[1]
+PAPER = REPO / "examples" / "paper-2d.yaml"
 TIME_SCALE = 4.0
 T = TypeVar("T")
 
@@ -74,6 +74,41 @@ def assert_each_visited_once(monitor: SwarmMonitor) -> None:
 
 def first_visits(monitor: SwarmMonitor) -> int:
     return len(monitor.visited)
+
+
+def test_paper_mission_with_the_command(tmp_path: Path) -> None:
+    """`skein swarm examples/paper-2d.yaml`: 4 UAVs, 8 waypoints, each visited once; the
+    summary compares with the offline plan, and the flown tracks are drawn."""
+    out = tmp_path / "paper"
+    proc = subprocess.run(
+        [sys.executable, "-m", "agent.cli", "swarm", str(PAPER), "--time-scale",
+         f"{TIME_SCALE:g}", "--out", str(out), "--swarm", "paper"],
+        cwd=tmp_path, capture_output=True, text=True, timeout=180,
+        env={**os.environ, "PYTHONUNBUFFERED": "1"})
+    assert proc.returncode == 0, proc.stdout + proc.stderr
+    summary = json.loads((out / "summary.json").read_text())
+    assert summary["complete"] is True and summary["visited"] == 8
+    assert summary["repeated_visits"] == {}
+    assert sorted(summary["visits"]) == [f"wp{i}" for i in range(1, 9)]
+    assert summary["offline_mission_time_s"] > 0 and summary["mission_time_s"] > 0
+    assert summary["ratio_to_offline"] == pytest.approx(
+        summary["mission_time_s"] / summary["offline_mission_time_s"], rel=1e-3)
+    assert set(summary["max_setpoint_gap_s"]) == {"uav1", "uav2", "uav3", "uav4"}
+    assert set(summary["vehicles"]) == {"uav1", "uav2", "uav3", "uav4"}
+    assert summary["plot"] is not None and Path(summary["plot"]).stat().st_size > 10_000
+    assert "each exactly once" in proc.stdout and "against the offline plan" in proc.stdout
+    assert "visited 8/8" in proc.stdout  # the progress display
+    for name in ("sim", "leader", "uav1", "uav2", "uav3", "uav4"):
+        assert (out / "logs" / f"{name}.log").is_file()
+    for uav in ("uav1", "uav2", "uav3", "uav4"):
+        config = yaml.safe_load((out / "config" / f"{uav}.yaml").read_text())
+        assert config["uav_id"] == uav and config["time_scale"] == TIME_SCALE
+        assert config["mavlink_url"].startswith("udpin://127.0.0.1:")
+    # The agents' recordings of this very run replay: every solve checked against its inputs.
+    rep = subprocess.run([sys.executable, "-m", "agent.cli", "replay", str(out / "uav1.mcap"),
+                          "--quiet", "--jobs", "2"], capture_output=True, text=True, timeout=300)
+    assert rep.returncode == 0, rep.stdout + rep.stderr
+    assert "solves:" in rep.stdout and "DIVERGED" not in rep.stdout
 
 
 def test_an_agent_killed_mid_mission_has_its_waypoints_flown_by_others(tmp_path: Path) -> None:

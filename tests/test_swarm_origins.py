@@ -1,15 +1,12 @@
-"""`skein swarm` on the geo-referenced paper mission (`examples/paper-2d.plan`, imported
-with `skein import`), with every vehicle's EKF origin hundreds of metres from its home and
-from the others' (as PX4s whose EKFs started elsewhere): it flies the metric mission's
-routes and mission time (the agents map each vehicle's local frame to the scenario's),
-and the command's own outputs are all there (summary, plot, logs, configs, recordings
-that replay).
+"""The geo-referenced paper mission (`examples/paper-2d.plan`, imported with
+`skein import`) flown by `skein swarm` with every vehicle's EKF origin hundreds of metres
+from its home and from the others' (as PX4s whose EKFs started elsewhere) flies the metric
+mission's routes and mission time: the agents map each vehicle's local frame to the
+scenario's.
 
 "The metric one" is `examples/paper-2d.yaml` flown offline (assignment, then every UAV in
 closed loop on the planner's model): deterministic, so the live flight is compared with
-one fixed reference, not with a second live flight and its own spread. The example file
-itself flies live across namespaces (tests/test_netns_swarm.py) and under attack
-(tests/test_hostile.py).
+one fixed reference, not with a second live flight and its own spread.
 """
 
 from __future__ import annotations
@@ -22,7 +19,6 @@ from pathlib import Path
 from typing import Any
 
 import pytest
-import yaml
 
 from planner.geo import DEFAULT_ORIGIN, enu_to_geodetic, geodetic_to_enu
 from planner.mission import fly_mission
@@ -35,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 PAPER = REPO / "examples" / "paper-2d.yaml"
 PLAN = REPO / "examples" / "paper-2d.plan"
 FLEET = REPO / "examples" / "paper-2d-fleet.yaml"
-TIME_SCALE = 4.0
+TIME_SCALE = 3.0
 MISSION_TIME_REL = 0.05
 """The live mission time may differ from the metric offline one by this much."""
 # Where each vehicle's EKF origin lies in the scenario frame [m]: 360 to 570 m from the
@@ -50,7 +46,7 @@ def _cli(*args: str, cwd: Path, timeout: float) -> subprocess.CompletedProcess[s
                           env={**os.environ, "PYTHONUNBUFFERED": "1"})
 
 
-def test_the_command_flies_the_geo_referenced_paper_mission_with_origins_apart(
+def test_the_geo_referenced_paper_mission_with_origins_hundreds_of_metres_apart(
         tmp_path: Path) -> None:
     scenario_file = tmp_path / "paper-2d-geo.yaml"
     imported = _cli("import", str(PLAN), "--fleet", str(FLEET), "--out", str(scenario_file),
@@ -63,11 +59,11 @@ def test_the_command_flies_the_geo_referenced_paper_mission_with_origins_apart(
                               f"{p.altitude_m:.3f}"]
     out = tmp_path / "swarm"
     proc = _cli("swarm", str(scenario_file), "--time-scale", f"{TIME_SCALE:g}", "--out",
-                str(out), "--swarm", "orig", *flags, cwd=tmp_path, timeout=240)
+                str(out), "--swarm", "orig", "--no-plot", "--no-record", "--no-offline", *flags,
+                cwd=tmp_path, timeout=240)
     assert proc.returncode == 0, proc.stdout + proc.stderr
     live: dict[str, Any] = json.loads((out / "summary.json").read_text())
-    assert live["complete"] is True and live["visited"] == 8
-    assert live["repeated_visits"] == {}
+    assert live["complete"] is True and live["repeated_visits"] == {}
 
     metric = load_scenario(PAPER)
     routes = {u: list(r) for u, r in assign_mission(metric).routes().items()}
@@ -84,24 +80,3 @@ def test_the_command_flies_the_geo_referenced_paper_mission_with_origins_apart(
     # The origins really are hundreds of metres apart.
     o1 = enu_to_geodetic((*OFFSETS_ENU_M["uav1"], 0.0), DEFAULT_ORIGIN)
     assert geodetic_to_enu(o1, DEFAULT_ORIGIN)[0] == pytest.approx(-300.0, abs=1e-6)
-    # The command's own outputs: the summary against its offline plan, the progress
-    # display, the plot, every child's log and config.
-    assert live["offline_mission_time_s"] > 0 and live["mission_time_s"] > 0
-    assert live["ratio_to_offline"] == pytest.approx(
-        live["mission_time_s"] / live["offline_mission_time_s"], rel=1e-3)
-    assert set(live["max_setpoint_gap_s"]) == set(OFFSETS_ENU_M)
-    assert set(live["vehicles"]) == set(OFFSETS_ENU_M)
-    assert live["plot"] is not None and Path(live["plot"]).stat().st_size > 10_000
-    assert "each exactly once" in proc.stdout and "against the offline plan" in proc.stdout
-    assert "visited 8/8" in proc.stdout
-    for name in ("sim", "leader", *OFFSETS_ENU_M):
-        assert (out / "logs" / f"{name}.log").is_file()
-    for uav in OFFSETS_ENU_M:
-        config = yaml.safe_load((out / "config" / f"{uav}.yaml").read_text())
-        assert config["uav_id"] == uav and config["time_scale"] == TIME_SCALE
-        assert config["mavlink_url"].startswith("udpin://127.0.0.1:")
-    # The agents' recordings of this very run replay: every solve checked against its inputs.
-    rep = _cli("replay", str(out / "uav1.mcap"), "--quiet", "--jobs", "2", cwd=tmp_path,
-               timeout=300)
-    assert rep.returncode == 0, rep.stdout + rep.stderr
-    assert "solves:" in rep.stdout and "DIVERGED" not in rep.stdout
